@@ -1,0 +1,44 @@
+"""`magstep`: one command with a sub-command per job; each service package registers its own."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+SERVICE_CLIS = (
+    "services.status",
+    "services.acquisition.cli",
+    "services.calibration.cli",
+    "services.navigation.cli",
+    "services.recorder.cli",
+    "services.up",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole `magstep` argument parser, with every service's sub-commands."""
+    parser = argparse.ArgumentParser(prog="magstep", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    report = commands.add_parser("report", help="write PNG plots of calibrations and tracks")
+    reports = report.add_subparsers(dest="report_kind", metavar="KIND", required=True)
+    for name in SERVICE_CLIS:
+        importlib.import_module(name).register(commands, reports)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse arguments and run the chosen sub-command; its return value is the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * args.verbose if args.verbose else logging.INFO
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s %(message)s", stream=sys.stderr
+    )
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
