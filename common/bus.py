@@ -1,0 +1,183 @@
+"""Zenoh configuration and session helpers: publishers, channel-drained subscribers, liveliness.
+
+The default configuration keeps everything on this machine: a peer listening on a loopback port
+chosen by the system, connecting to the loopback rendezvous ``tcp/127.0.0.1:7447`` (a ``magstep
+router``, which ``magstep up`` starts), multicast scouting off. Peers learn of each other through
+the rendezvous (gossip) and connect directly. Several machines: a router reachable by all and
+``--connect tcp/HOST:7447``, or a json5 file from ``deploy/zenoh/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from common import keys
+
+log = logging.getLogger("magstep.bus")
+
+DEFAULT_RENDEZVOUS = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+MODES = ("peer", "client", "router")
+
+# Streams whose loss is not acceptable: publishers block rather than drop (the recorder and the
+# calibration collect them); anything else (status, control) may drop under congestion.
+BLOCKING_STREAMS = ("imu", "mag/raw", "mag/corrected", "pose")
+
+
+def make_config(
+    mode: str = "peer",
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | None = None,
+    timestamps: bool = True,
+) -> zenoh.Config:
+    """A zenoh Config: from ``config_file`` (json5) if given, then mode and endpoints on top.
+
+    ``listen``/``connect`` None means the loopback defaults for peers (listen on a free port,
+    connect to the rendezvous); an empty list means none. Multicast scouting is off unless the
+    file turns it on.
+    """
+    if mode not in MODES:
+        raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if config_file:
+        if not os.path.exists(config_file):
+            raise FileNotFoundError(f"zenoh config file not found: {config_file}")
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", json.dumps(mode))
+    if listen is None and not config_file:
+        listen = [DEFAULT_RENDEZVOUS] if mode == "router" else [DEFAULT_LISTEN]
+    if connect is None and not config_file:
+        connect = [] if mode == "router" else [DEFAULT_RENDEZVOUS]
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect is not None:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if timestamps:
+        conf.insert_json5("timestamping/enabled", "true")
+    return conf
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The bus flags every command that talks to zenoh takes."""
+    group = parser.add_argument_group("bus")
+    group.add_argument("--namespace", default=keys.DEFAULT_NAMESPACE, help="key namespace")
+    group.add_argument("--config", dest="zenoh_config", help="zenoh json5 config file")
+    group.add_argument("--mode", choices=MODES, default=None, help="zenoh mode (default peer)")
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to (repeatable; default {DEFAULT_RENDEZVOUS})",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (repeatable; default {DEFAULT_LISTEN})",
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The zenoh Config that the bus flags describe; the namespace is validated too."""
+    keys.validate_name(args.namespace, "namespace")
+    return make_config(
+        mode=args.mode or "peer",
+        listen=args.listen,
+        connect=args.connect,
+        config_file=args.zenoh_config,
+    )
+
+
+def congestion_for(key: str) -> zenoh.CongestionControl:
+    """BLOCK for device data streams that must not be lost, DROP for everything else."""
+    if any(key.endswith("/" + stream) for stream in BLOCKING_STREAMS):
+        return zenoh.CongestionControl.BLOCK
+    return zenoh.CongestionControl.DROP
+
+
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher with the congestion control that its key calls for."""
+    return session.declare_publisher(key, congestion_control=congestion_for(key))
+
+
+def sample_bytes(sample: zenoh.Sample) -> bytes:
+    """The payload of a sample as bytes."""
+    return sample.payload.to_bytes()
+
+
+def query_params(query: zenoh.Query) -> dict[str, str]:
+    """The selector parameters of a query as a dict (``?version=3;history`` -> ...)."""
+    return dict(query.parameters)
+
+
+class ChannelSubscriber:
+    """A subscriber whose samples queue in a bounded FifoChannel drained by its own thread.
+
+    A slow handler fills the channel and back-pressures the publishers (BLOCK) instead of stalling
+    the session's callback thread. A handler that raises is logged and counted through
+    ``on_error``; the thread carries on.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        handler: Callable[[zenoh.Sample], None],
+        capacity: int = 4096,
+        on_error: Callable[[zenoh.Sample, BaseException], None] | None = None,
+        name: str | None = None,
+    ) -> None:
+        self.key_expr = key_expr
+        self._handler = handler
+        self._on_error = on_error
+        self._subscriber = session.declare_subscriber(
+            key_expr, zenoh.handlers.FifoChannel(capacity)
+        )
+        self._channel = self._subscriber.handler
+        self._thread = threading.Thread(
+            target=self._drain, name=name or f"sub:{key_expr}", daemon=True
+        )
+        self._closed = threading.Event()
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._closed.is_set():
+            try:
+                sample = self._channel.recv()
+            except Exception:  # the channel is closed when the subscriber is undeclared
+                break
+            try:
+                self._handler(sample)
+            except Exception as exc:
+                if self._on_error is not None:
+                    self._on_error(sample, exc)
+                else:
+                    log.exception("handler_error key=%s", sample.key_expr)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Undeclare the subscriber and wait for the thread to finish what it holds."""
+        self._closed.set()
+        try:
+            self._subscriber.undeclare()
+        except Exception:
+            log.debug("undeclare failed key=%s", self.key_expr, exc_info=True)
+        self._thread.join(timeout_s)
+
+
+def reply_json(query: zenoh.Query, value: Any, key: str | None = None) -> None:
+    """Answer a query with a JSON document and finish it."""
+    with query:
+        query.reply(key or query.key_expr, json.dumps(value).encode(), encoding="application/json")

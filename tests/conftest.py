@@ -1,0 +1,73 @@
+"""Shared test helpers: the real recordings, free ports, zenoh endpoints and service processes."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
+SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
+
+
+def shared_data_path(rel: str) -> pathlib.Path:
+    """Path of a file under ../shared/data; skips when absent, fails when absent under CI=true."""
+    path = SHARED_DATA / rel
+    if not path.exists():
+        reason = f"shared recording not found: {path}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    return path
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def router_endpoint():
+    """A zenoh router on a free loopback port for the test; yields its endpoint string."""
+    import zenoh
+
+    from common import bus
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = bus.make_config(mode="router", listen=[endpoint], connect=[])
+    with zenoh.open(conf):
+        yield endpoint
+
+
+def magstep_command(*args: str) -> list[str]:
+    """argv that runs `magstep ARGS` with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def start_magstep(*args: str, log_path: pathlib.Path | None = None) -> subprocess.Popen:
+    """Start `magstep ARGS` as a separate process; stderr goes to log_path when given."""
+    err = open(log_path, "wb") if log_path else subprocess.DEVNULL  # noqa: SIM115
+    return subprocess.Popen(
+        magstep_command(*args),
+        cwd=PROJECT_ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=err,
+        start_new_session=True,
+    )
+
+
+def wait_until(predicate, timeout_s: float = 20.0, interval_s: float = 0.1):
+    """Poll predicate until it returns a truthy value or the timeout passes; returns that value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value
+        time.sleep(interval_s)
