@@ -217,7 +217,8 @@ class Service:
         kind: str | None = None,
         capacity: int = 4096,
     ) -> bus.ChannelSubscriber:
-        """Subscribe; ``handler(key, message)`` gets decoded messages (raw bytes if kind is None).
+        """Subscribe; ``handler(key, message)`` gets decoded messages of ``kind`` (a message KIND,
+        ``"any"`` for every type, None for the raw bytes).
 
         A payload that fails to decode, or a handler that raises PayloadError or ValueError, is
         counted as ``rejected`` and logged; the subscription carries on.
@@ -227,7 +228,10 @@ class Service:
             key = str(sample.key_expr)
             raw = bus.sample_bytes(sample)
             self.count("received")
-            message: Any = raw if kind is None else messages.decode(raw, kind)
+            if kind is None:
+                message: Any = raw
+            else:
+                message = messages.decode(raw, None if kind == "any" else kind)
             handler(key, message)
 
         def on_error(sample: zenoh.Sample, exc: BaseException) -> None:

@@ -1,7 +1,29 @@
-"""Placeholder, replaced by the foundation."""
+"""`magstep router` (the loopback rendezvous, or a site's router) and `magstep up` (everything)."""
+
+from __future__ import annotations
 
 import argparse
 
+from common import bus
+from services.runtime import Service
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """A zenoh router inside a magstep service (liveliness and status like any other)."""
+    listen = args.listen or [bus.DEFAULT_RENDEZVOUS]
+    conf = bus.make_config(
+        mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config
+    )
+    service = Service("router", args, config=conf)
+    with service:
+        service.log.info("routing listen=%s", ",".join(listen))
+        service.wait()
+    return 0
+
 
 def register(commands: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
-    """Add this module's sub-commands."""
+    """`magstep router`."""
+    p = commands.add_parser("router", help="run a zenoh router (default on tcp/127.0.0.1:7447)")
+    bus.add_bus_arguments(p)
+    p.add_argument("--instance", default=None, help="instance name (default HOST-PID)")
+    p.set_defaults(func=run_router)
