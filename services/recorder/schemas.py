@@ -1,0 +1,213 @@
+"""What a recording says about its payloads: schemas, payload classification, Foxglove poses.
+
+Pure functions, no I/O. A payload on the bus is classified by a light look at its msgpack map
+(schema version, ``type``, block count and host times); field contents are not validated here, the
+recorder stores what it receives. Anything that is not a map of a known type and version is
+classified ``raw`` and recorded byte for byte.
+
+Schemas are JSON schemas (MCAP schema encoding ``jsonschema``) derived from the field tables of
+``common.messages``; the Foxglove pose channel follows ``foxglove.PoseInFrame`` (timestamp,
+frame_id, pose.position x/y/z in metres, pose.orientation x/y/z/w quaternion).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import msgpack
+
+from common import messages
+
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "msgpack"
+RAW_KIND = "raw"
+RAW_MESSAGE_ENCODING = "raw"
+RAW_SCHEMA_NAME = "magstep.raw"
+POSE_IN_FRAME_NAME = "foxglove.PoseInFrame"
+POSE_IN_FRAME_ENCODING = "json"
+POSE_FRAME_ID = "enu"
+FOXGLOVE_TOPIC_SUFFIX = "/foxglove"
+COUNTER_KINDS = ("imu", "mag")
+
+RAW_SCHEMA: dict[str, Any] = {
+    "title": RAW_SCHEMA_NAME,
+    "description": "payload bytes exactly as received on the bus; not a valid magstep message "
+    "(not msgpack, not a map, unknown schema version or type, or no usable block count)",
+    "type": "string",
+    "contentEncoding": "binary",
+}
+
+_TIME = {
+    "type": "object",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
+}
+_VECTOR3 = {
+    "type": "object",
+    "properties": {axis: {"type": "number"} for axis in "xyz"},
+}
+_QUATERNION = {
+    "type": "object",
+    "properties": {axis: {"type": "number"} for axis in "xyzw"},
+}
+POSE_IN_FRAME_SCHEMA: dict[str, Any] = {
+    "title": POSE_IN_FRAME_NAME,
+    "description": "A timestamped pose for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": {
+            "type": "object",
+            "properties": {"position": _VECTOR3, "orientation": _QUATERNION},
+        },
+    },
+}
+
+
+@dataclass(frozen=True)
+class SchemaSpec:
+    """One MCAP schema record: name, schema encoding, schema bytes, and its channels' encoding."""
+
+    name: str
+    encoding: str
+    data: bytes
+    message_encoding: str
+
+
+def _json_bytes(schema: dict[str, Any]) -> bytes:
+    return json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+
+
+@cache
+def schema_for(kind: str) -> SchemaSpec:
+    """The schema of a message kind of ``common.messages.FIELDS``, or of ``raw``."""
+    if kind == RAW_KIND:
+        return SchemaSpec(
+            RAW_SCHEMA_NAME, SCHEMA_ENCODING, _json_bytes(RAW_SCHEMA), RAW_MESSAGE_ENCODING
+        )
+    if kind not in messages.FIELDS:
+        raise KeyError(f"unknown message kind {kind!r}")
+    return SchemaSpec(
+        f"magstep.{kind}",
+        SCHEMA_ENCODING,
+        _json_bytes(messages.json_schema(kind)),
+        MESSAGE_ENCODING,
+    )
+
+
+POSE_IN_FRAME = SchemaSpec(
+    POSE_IN_FRAME_NAME, SCHEMA_ENCODING, _json_bytes(POSE_IN_FRAME_SCHEMA), POSE_IN_FRAME_ENCODING
+)
+
+
+@dataclass(frozen=True)
+class Classified:
+    """A payload's kind (``raw`` when unusable), its decoded map (None when raw), and log time.
+
+    log_time_ns: the first sample's host time ``t_host[0]`` in ns since the Unix epoch for blocks,
+    None when the payload carries no usable host time (the recorder then uses its receive time).
+    """
+
+    kind: str
+    body: dict[str, Any] | None
+    log_time_ns: int | None
+
+
+_RAW = Classified(RAW_KIND, None, None)
+
+
+def classify(payload: bytes) -> Classified:
+    """Kind, map and host time of a payload, without judging its field contents."""
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+    except Exception:  # msgpack raises several unrelated types on corrupt input
+        return _RAW
+    if not isinstance(body, dict) or body.get("v") != messages.SCHEMA_VERSION:
+        return _RAW
+    kind = body.get("type")
+    if kind not in messages.FIELDS:
+        return _RAW
+    if kind not in messages.BLOCK_KINDS:
+        return Classified(kind, body, None)
+    n = body.get("n")
+    if type(n) is not int or n < 1:
+        return _RAW
+    return Classified(kind, body, _first_host_time_ns(body.get("t_host")))
+
+
+def _first_host_time_ns(t_host: Any) -> int | None:
+    if not isinstance(t_host, list) or not t_host:
+        return None
+    first = t_host[0]
+    if type(first) not in (float, int) or not math.isfinite(first) or first < 0:
+        return None
+    return int(round(first * 1e9))
+
+
+class CounterGaps:
+    """Samples missing from one key's stream, from its unwrapped packet ``counter`` column.
+
+    A step of k > 1 between consecutive counters counts k - 1 lost samples; a counter that does not
+    increase (a device restart, a replay started again) starts a new run without counting.
+    """
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.lost = 0
+
+    def update(self, counters: Any) -> int:
+        """Feed one block's counter column; returns the samples lost before and inside it."""
+        if not isinstance(counters, list):
+            return 0
+        lost = 0
+        last = self.last
+        for value in counters:
+            if type(value) is not int:
+                continue
+            if last is not None and value > last + 1:
+                lost += value - last - 1
+            last = value
+        self.last = last
+        self.lost += lost
+        return lost
+
+
+def pose_in_frame(body: dict[str, Any]) -> list[bytes]:
+    """``foxglove.PoseInFrame`` JSON messages, one per sample of a pose block map.
+
+    Our quaternion is [w x y z]; Foxglove's orientation is {x, y, z, w}. Samples with missing or
+    mistyped position, quaternion or host time are left out.
+    """
+    out: list[bytes] = []
+    positions = body.get("position")
+    quaternions = body.get("quaternion")
+    times = body.get("t_host")
+    if not (
+        isinstance(positions, list) and isinstance(quaternions, list) and isinstance(times, list)
+    ):
+        return out
+    for t, p, q in zip(times, positions, quaternions, strict=False):
+        try:
+            sec = math.floor(float(t))
+            nsec = min(int(round((float(t) - sec) * 1e9)), 999_999_999)
+            x, y, z = (float(v) for v in p)
+            w, qx, qy, qz = (float(v) for v in q)
+        except (TypeError, ValueError):
+            continue
+        message = {
+            "timestamp": {"sec": sec, "nsec": nsec},
+            "frame_id": POSE_FRAME_ID,
+            "pose": {
+                "position": {"x": x, "y": y, "z": z},
+                "orientation": {"x": qx, "y": qy, "z": qz, "w": w},
+            },
+        }
+        out.append(json.dumps(message, separators=(",", ":")).encode())
+    return out
