@@ -90,12 +90,18 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The zenoh Config that the bus flags describe; the namespace is validated too."""
+def config_from_args(args: argparse.Namespace, default_mode: str = "peer") -> zenoh.Config:
+    """The zenoh Config that the bus flags describe; the namespace is validated too.
+
+    Long-running services default to peer mode; short-lived commands that only ask (status,
+    calibration queries) pass ``default_mode="client"``, so that their first query already sees
+    everything the router knows instead of a peer mesh that has not converged yet.
+    """
     keys.validate_name(args.namespace, "namespace")
+    mode = args.mode or default_mode
     return make_config(
-        mode=args.mode or "peer",
-        listen=args.listen,
+        mode=mode,
+        listen=args.listen if args.listen is not None or mode != "client" else [],
         connect=args.connect,
         config_file=args.zenoh_config,
     )

@@ -94,16 +94,17 @@ def format_table(entries: list[dict]) -> str:
 
 
 def run_status(args: argparse.Namespace) -> int:
-    conf = bus.config_from_args(args)
-    with zenoh.open(conf) as session:
-        connected = list(session.info.routers_zid()) + list(session.info.peers_zid())
-        entries = collect_status(session, args.namespace, args.timeout)
-    if not connected:
+    conf = bus.config_from_args(args, default_mode="client")
+    try:
+        with zenoh.open(conf) as session:
+            entries = collect_status(session, args.namespace, args.timeout)
+    except zenoh.ZError as exc:
         print(
-            "magstep status: not connected to any zenoh router or peer "
-            f"(connect endpoints {args.connect or [bus.DEFAULT_RENDEZVOUS]})",
+            f"magstep status: cannot reach the bus at {args.connect or [bus.DEFAULT_RENDEZVOUS]} "
+            f"({exc}); is `magstep router` or `magstep up` running?",
             file=sys.stderr,
         )
+        return 1
     if args.json:
         print(json.dumps(entries, indent=None))
     else:

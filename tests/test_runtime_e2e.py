@@ -1,0 +1,127 @@
+"""Services as separate processes on loopback zenoh: status, SIGKILL, malformed payloads."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import free_port, magstep_command, start_magstep, wait_until
+
+from common import bus, messages
+
+pytestmark = pytest.mark.e2e
+
+
+def status_entries(endpoint):
+    out = subprocess.run(
+        magstep_command("status", "--connect", endpoint, "--json"),
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    )
+    return json.loads(out.stdout)
+
+
+def by_service(entries):
+    return {e["service"]: e for e in entries}
+
+
+def imu(n, start):
+    return messages.ImuBlock(
+        device="dev1",
+        t_device=np.arange(start, start + n) * 0.01,
+        counter=np.arange(start, start + n),
+        t_host=np.full(n, time.time()),
+        acc=np.tile([0.0, 0.0, 9.81], (n, 1)),
+        gyr=np.zeros((n, 3)),
+    )
+
+
+def test_services_meet_show_in_status_survive_bad_payloads_and_vanish_when_killed(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    tap_out = open(tmp_path / "tap.out", "wb")  # noqa: SIM115
+    tap = subprocess.Popen(
+        magstep_command("tap", "--connect", endpoint, "magstep/dev/**"),
+        stdout=tap_out,
+        stderr=open(tmp_path / "tap.log", "wb"),
+        start_new_session=True,
+    )
+    try:
+        both = wait_until(
+            lambda: {"router", "tap"} <= set(by_service(status_entries(endpoint))), 30
+        )
+        assert both, "router and tap did not both appear in magstep status"
+
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+            pub = bus.declare_publisher(session, "magstep/dev/dev1/imu")
+            wait_until(lambda: pub.matching_status.matching, 10)
+            pub.put(messages.encode(imu(5, 0)))
+            for bad in (b"\x00\x01garbage", b"", b"\x81\xa1v\x63", b"\x93\x01\x02\x03"):
+                pub.put(bad)
+            pub.put(messages.encode(imu(3, 5)))
+
+            def counters():
+                return by_service(status_entries(endpoint))["tap"]["counters"]
+
+            seen = wait_until(lambda: counters().get("rejected", 0) >= 4 and counters(), 20)
+            assert seen, f"tap did not count the rejected payloads: {counters()}"
+            assert seen["rejected"] == 4
+            assert seen["printed"] == 2
+            assert tap.poll() is None, "tap died on a malformed payload"
+
+        lines = [json.loads(x) for x in (tmp_path / "tap.out").read_text().splitlines()]
+        assert [x["counter"] for x in lines] == [[0, 1, 2, 3, 4], [5, 6, 7]]
+        assert "rejected key=magstep/dev/dev1/imu" in (tmp_path / "tap.log").read_text()
+
+        t0 = time.monotonic()
+        os.killpg(tap.pid, signal.SIGKILL)
+        tap.wait(10)
+        gone = wait_until(lambda: "tap" not in by_service(status_entries(endpoint)), 10)
+        assert gone, "a SIGKILLed service still shows in magstep status"
+        assert "router" in by_service(status_entries(endpoint))
+        print(f"killed service left status after {time.monotonic() - t0:.2f} s")
+    finally:
+        for proc in (tap, router):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(10)
+        tap_out.close()
+
+
+def test_sigterm_stops_a_service_cleanly(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / "router.log"
+    router = start_magstep("router", "--listen", endpoint, log_path=log)
+    assert wait_until(lambda: "router" in by_service(status_entries(endpoint)), 30)
+    os.killpg(router.pid, signal.SIGTERM)
+    assert router.wait(10) == 0
+    text = log.read_text()
+    assert "signal=SIGTERM stopping" in text
+    assert "service=router" in text and "stopped counters=" in text
+
+
+def test_status_says_when_the_bus_is_unreachable_or_empty():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = subprocess.run(
+        magstep_command("status", "--connect", endpoint),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert out.returncode == 1
+    assert "cannot reach the bus" in out.stderr and endpoint in out.stderr
+    with zenoh.open(bus.make_config(mode="router", listen=[endpoint], connect=[])):
+        out = subprocess.run(
+            magstep_command("status", "--connect", endpoint),
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    assert out.returncode == 0
+    assert "no magstep service is up" in out.stdout
