@@ -290,8 +290,9 @@ def test_pose_in_frame_reorders_the_quaternion():
         "position": [[1.0, 2.0, 3.0]],
         "quaternion": [[0.5, 0.1, 0.2, 0.3]],
     }
-    (encoded,) = schemas.pose_in_frame(body)
+    ((stamp, encoded),) = schemas.pose_in_frame(body)
     pose = json.loads(encoded)
+    assert stamp == int(T0) * 10**9 + 250_000_000
     assert pose["timestamp"] == {"sec": int(T0), "nsec": 250_000_000}
     assert pose["pose"]["orientation"] == {"x": 0.1, "y": 0.2, "z": 0.3, "w": 0.5}
     assert pose["pose"]["position"] == {"x": 1.0, "y": 2.0, "z": 3.0}

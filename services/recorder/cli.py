@@ -1,7 +1,208 @@
-"""Command-line entry points of this service (registered by services.cli)."""
+"""`magstep record`, `magstep record recover`, `magstep replay`, `magstep export`."""
+
+from __future__ import annotations
 
 import argparse
+import logging
+import sys
+from pathlib import Path
+
+from common import bus, keys
+from services.recorder import mcapio
+
+log = logging.getLogger("magstep.recorder")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _rate(text: str) -> float | None:
+    from services.recorder.replay import parse_rate
+
+    try:
+        return parse_rate(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def register(commands: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
     """Add this service's sub-commands to `magstep` and its `magstep report` kinds."""
+    from services.runtime import add_service_arguments
+
+    record = commands.add_parser(
+        "record",
+        help="record every key on the bus into MCAP files",
+        description="Record the bus into rotating, crash-safe MCAP files (`--out DIR`), or "
+        "`record recover FILE` to rewrite a file cut short by a crash.",
+    )
+    record.add_argument("--out", type=Path, help="folder for the MCAP files")
+    record.add_argument("--keys", default=None, help="key expression (default {ns}/**)")
+    record.add_argument(
+        "--chunk-bytes",
+        type=_positive_int,
+        default=mcapio.DEFAULT_CHUNK_BYTES,
+        help="close a chunk at this many bytes (default 1 MiB)",
+    )
+    record.add_argument(
+        "--chunk-seconds",
+        type=_positive_float,
+        default=mcapio.DEFAULT_CHUNK_SECONDS,
+        help="close a chunk at this age (default 1 s: a crash loses at most this)",
+    )
+    record.add_argument(
+        "--rotate-bytes",
+        type=_positive_int,
+        default=mcapio.DEFAULT_ROTATE_BYTES,
+        help="start a new file at this size (default 1 GiB)",
+    )
+    record.add_argument(
+        "--rotate-seconds",
+        type=_positive_float,
+        default=mcapio.DEFAULT_ROTATE_SECONDS,
+        help="start a new file at this age (default 3600 s)",
+    )
+    record.add_argument(
+        "--queue",
+        type=_positive_int,
+        default=4096,
+        help="samples held before publishers are made to wait (default 4096)",
+    )
+    record.add_argument("--fsync", action="store_true", help="fsync every closed chunk")
+    add_service_arguments(record)
+    record.set_defaults(func=_record)
+    actions = record.add_subparsers(dest="record_action", metavar="ACTION")
+    recover = actions.add_parser(
+        "recover", help="rewrite a truncated MCAP file into a complete, indexed one"
+    )
+    recover.add_argument("file", type=Path)
+    recover.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        help="where to write (default FILE with .recovered.mcap)",
+    )
+    recover.set_defaults(func=_recover)
+
+    replay = commands.add_parser("replay", help="put a recording back on the bus")
+    replay.add_argument("file", type=Path)
+    replay.add_argument(
+        "--rate",
+        type=_rate,
+        default=1.0,
+        help="1 for the original timing, N for N times faster, max for no waiting",
+    )
+    replay.add_argument("--keys", default=None, help="only keys under this key expression")
+    add_service_arguments(replay)
+    replay.set_defaults(func=_replay, namespace=None)
+
+    export = commands.add_parser("export", help="write a recording as CSV files")
+    export.add_argument("file", type=Path)
+    export.add_argument(
+        "--csv", type=Path, required=True, metavar="DIR", help="folder for one CSV per key"
+    )
+    export.set_defaults(func=_export)
+
+
+def _record(args: argparse.Namespace) -> int:
+    from services.recorder import service
+    from services.runtime import Service
+
+    if args.out is None:
+        print("magstep record: --out DIR is required", file=sys.stderr)
+        return 2
+    try:
+        rec = Service(service.SERVICE_NAME, args)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"magstep record: {exc}", file=sys.stderr)
+        return 2
+    key_expr = args.keys or keys.everything(rec.namespace)
+    return service.run(
+        rec,
+        args.out,
+        key_expr,
+        chunk_bytes=args.chunk_bytes,
+        chunk_seconds=args.chunk_seconds,
+        rotate_bytes=args.rotate_bytes,
+        rotate_seconds=args.rotate_seconds,
+        queue=args.queue,
+        fsync=args.fsync,
+    )
+
+
+def _recover(args: argparse.Namespace) -> int:
+    source: Path = args.file
+    if not source.is_file():
+        print(f"magstep record recover: no such file {source}", file=sys.stderr)
+        return 2
+    target = args.output or source.with_name(source.stem + ".recovered.mcap")
+    try:
+        report = mcapio.recover(source, target)
+    except (mcapio.RecordingFormatError, ValueError, OSError) as exc:
+        print(f"magstep record recover: {exc}", file=sys.stderr)
+        return 2
+    state = "complete" if report.complete else f"cut at byte {report.stopped_at} ({report.reason})"
+    print(f"{target}: {report.messages} messages from {report.chunks} chunks; source {state}")
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from services.recorder import replay
+    from services.runtime import Service
+
+    if not args.file.is_file():
+        print(f"magstep replay: no such file {args.file}", file=sys.stderr)
+        return 2
+    namespace = args.namespace
+    try:
+        if namespace is not None:
+            keys.validate_name(namespace, "namespace")
+        if args.keys is not None:
+            zenoh.KeyExpr(args.keys)
+        mcapio.RecordingReader(args.file)
+        args.namespace = namespace or keys.DEFAULT_NAMESPACE
+        config = bus.config_from_args(args)
+    except (ValueError, FileNotFoundError, zenoh.ZError, mcapio.RecordingFormatError) as exc:
+        print(f"magstep replay: {exc}", file=sys.stderr)
+        return 2
+    with Service("replay", args, config=config) as svc:
+        assert svc.session is not None
+        result = replay.replay(
+            svc.session,
+            args.file,
+            rate=args.rate,
+            key_expr=args.keys,
+            namespace=namespace,
+            stopping=svc.stopping.is_set,
+        )
+        svc.count("published", result.sent)
+    print(f"{args.file}: replayed {result.sent} messages on {len(result.per_key)} keys")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from services.recorder import export
+
+    if not args.file.is_file():
+        print(f"magstep export: no such file {args.file}", file=sys.stderr)
+        return 2
+    try:
+        result = export.export_csv(args.file, args.csv, progress=sys.stderr.isatty())
+    except (mcapio.RecordingFormatError, OSError) as exc:
+        print(f"magstep export: {exc}", file=sys.stderr)
+        return 2
+    for path, count in sorted(result.files.items()):
+        print(f"{path}: {count} rows")
+    return 0

@@ -179,13 +179,13 @@ class CounterGaps:
         return lost
 
 
-def pose_in_frame(body: dict[str, Any]) -> list[bytes]:
-    """``foxglove.PoseInFrame`` JSON messages, one per sample of a pose block map.
+def pose_in_frame(body: dict[str, Any]) -> list[tuple[int, bytes]]:
+    """``foxglove.PoseInFrame`` JSON messages with their time in ns, one per sample of a pose map.
 
     Our quaternion is [w x y z]; Foxglove's orientation is {x, y, z, w}. Samples with missing or
     mistyped position, quaternion or host time are left out.
     """
-    out: list[bytes] = []
+    out: list[tuple[int, bytes]] = []
     positions = body.get("position")
     quaternions = body.get("quaternion")
     times = body.get("t_host")
@@ -209,5 +209,7 @@ def pose_in_frame(body: dict[str, Any]) -> list[bytes]:
                 "orientation": {"x": qx, "y": qy, "z": qz, "w": w},
             },
         }
-        out.append(json.dumps(message, separators=(",", ":")).encode())
+        out.append(
+            (sec * 1_000_000_000 + nsec, json.dumps(message, separators=(",", ":")).encode())
+        )
     return out

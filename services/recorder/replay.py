@@ -1,0 +1,129 @@
+"""Replay: a recording's bus messages put back on the bus, with their original relative timing.
+
+Messages are sent in file order (the order the recorder received them), each at
+``start + (publish_time - first_publish_time) / rate``; ``rate`` None sends as fast as the bus takes
+them. Only bus payloads are replayed (channels with message encoding ``msgpack`` or ``raw``, byte
+for byte); derived channels (the Foxglove poses) are not. Publishers use congestion control BLOCK
+so that nothing is dropped on the way out.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from services.recorder import mcapio, schemas
+
+log = logging.getLogger("magstep.replay")
+
+BUS_ENCODINGS = (schemas.MESSAGE_ENCODING, schemas.RAW_MESSAGE_ENCODING)
+
+
+def parse_rate(text: str) -> float | None:
+    """``max`` -> None (no waiting); a positive number -> that speed-up factor."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        raise ValueError(f"rate must be a positive number or 'max', got {text!r}") from None
+    if not rate > 0 or rate == float("inf"):
+        raise ValueError(f"rate must be a positive number or 'max', got {text!r}")
+    return rate
+
+
+def retarget(topic: str, namespace: str | None) -> str:
+    """The topic with its first chunk (the namespace it was recorded under) replaced."""
+    if namespace is None:
+        return topic
+    _, sep, rest = topic.partition("/")
+    return f"{namespace}/{rest}" if sep else namespace
+
+
+@dataclass
+class ReplayResult:
+    """Messages sent, per key, and whether the recording was read to its end."""
+
+    sent: int
+    per_key: dict[str, int]
+    complete: bool
+    reason: str
+
+
+def bus_messages(
+    path: Path, key_filter: Callable[[str], bool] | None = None
+) -> tuple[mcapio.RecordingReader, Iterable[mcapio.RecordedMessage]]:
+    """A reader and its bus messages (optionally only topics that ``key_filter`` accepts)."""
+    reader = mcapio.RecordingReader(path)
+
+    def selected() -> Iterable[mcapio.RecordedMessage]:
+        for message in reader.messages():
+            if message.message_encoding not in BUS_ENCODINGS:
+                continue
+            if key_filter is not None and not key_filter(message.topic):
+                continue
+            yield message
+
+    return reader, selected()
+
+
+def key_matcher(expr: str | None) -> Callable[[str], bool] | None:
+    """A test for topics under a zenoh key expression (None: every topic)."""
+    if expr is None:
+        return None
+    selector = zenoh.KeyExpr(expr)
+    return lambda topic: selector.intersects(zenoh.KeyExpr(topic))
+
+
+def replay(
+    session: zenoh.Session,
+    path: Path,
+    *,
+    rate: float | None = 1.0,
+    key_expr: str | None = None,
+    namespace: str | None = None,
+    stopping: Callable[[], bool] = lambda: False,
+) -> ReplayResult:
+    """Put the bus messages of ``path`` on ``session``; returns what was sent."""
+    reader, selected = bus_messages(path, key_matcher(key_expr))
+    publishers: dict[str, zenoh.Publisher] = {}
+    per_key: dict[str, int] = {}
+    first_publish: int | None = None
+    start = time.monotonic()
+    sent = 0
+    for message in selected:
+        if stopping():
+            break
+        if rate is not None:
+            if first_publish is None:
+                first_publish = message.publish_time_ns
+            due = start + (message.publish_time_ns - first_publish) / 1e9 / rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        key = retarget(message.topic, namespace)
+        publisher = publishers.get(key)
+        if publisher is None:
+            publisher = publishers[key] = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        publisher.put(message.data)
+        per_key[key] = per_key.get(key, 0) + 1
+        sent += 1
+    for publisher in publishers.values():
+        publisher.undeclare()
+    result = reader.result
+    if not result.complete and not stopping():
+        log.warning(
+            "recording_truncated path=%s stopped_at=%d reason=%s (try `magstep record recover`)",
+            path,
+            result.stopped_at,
+            result.reason,
+        )
+    log.info("replayed path=%s messages=%d keys=%d", path, sent, len(per_key))
+    return ReplayResult(sent, per_key, result.complete, result.reason)

@@ -1,0 +1,197 @@
+"""The recording service: every sample under a key expression into rotating MCAP files.
+
+One subscriber (default ``{ns}/**``) queues samples in a bounded FifoChannel drained by one writer
+thread; when the writer falls behind, the channel fills and the publishers (congestion control
+BLOCK) wait, so memory stays bounded whatever the rate. A timer thread closes idle chunks every
+0.1 s so that a killed recorder loses at most the last ``chunk_seconds``.
+
+Per sample: log time is the first sample's host time ``t_host[0]`` when the payload has one, else
+the receive time; publish time is the zenoh timestamp when the sample carries one, else the receive
+time. Pose blocks are written a second time as ``foxglove.PoseInFrame`` JSON on ``{key}/foxglove``.
+
+Status (``details`` of the runtime's status): current file, files written, messages and bytes per
+key, samples missing from the recorded counters per key (``lost_samples``), and
+``recorder_lost``: messages received but not written (must stay zero).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from common import bus
+from services.recorder import mcapio, schemas
+from services.runtime import Service
+
+log = logging.getLogger("magstep.recorder")
+
+SERVICE_NAME = "recorder"
+DEFAULT_QUEUE = 4096
+TICK_SECONDS = 0.1
+
+
+class Recorder:
+    """Writes what a Service's session receives under ``key_expr`` through a RecordingWriter."""
+
+    def __init__(
+        self,
+        service: Service,
+        writer: mcapio.RecordingWriter,
+        key_expr: str,
+        queue: int = DEFAULT_QUEUE,
+    ) -> None:
+        self.service = service
+        self.writer = writer
+        self.key_expr = key_expr
+        self.queue = queue
+        self.lost_samples: dict[str, schemas.CounterGaps] = {}
+        self.sequences: dict[str, int] = {}
+        self.recorder_lost = 0
+        self.raw = 0
+        self._subscriber: bus.ChannelSubscriber | None = None
+        self._ticker: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Subscribe and start the chunk timer; the service must be started."""
+        assert self.service.session is not None
+        self.service.add_closer(self.writer.close)
+        self.service.add_details(self.details)
+        self._subscriber = bus.ChannelSubscriber(
+            self.service.session,
+            self.key_expr,
+            self.on_sample,
+            capacity=self.queue,
+            on_error=self._on_error,
+            name="recorder-writer",
+        )
+        self.service.add_closer(self._subscriber.close)
+        self._ticker = threading.Thread(target=self._tick, name="recorder-chunks", daemon=True)
+        self._ticker.start()
+        log.info("recording key_expr=%s out=%s", self.key_expr, self.writer.out_dir)
+
+    def _tick(self) -> None:
+        while not self.service.stopping.wait(TICK_SECONDS):
+            try:
+                self.writer.tick()
+            except Exception:
+                log.exception("chunk_close_failed")
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """Record one sample; nothing in its payload can make this raise."""
+        received_ns = time.time_ns()
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        stamp = sample.timestamp
+        publish_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else received_ns
+        self.record(key, payload, received_ns, publish_ns)
+
+    def record(self, key: str, payload: bytes, received_ns: int, publish_ns: int) -> None:
+        """Classify and write one payload received on ``key``."""
+        self.service.count("received")
+        found = schemas.classify(payload)
+        log_ns = found.log_time_ns if found.log_time_ns is not None else received_ns
+        sequence = self.sequences.get(key, 0) + 1
+        self.sequences[key] = sequence
+        try:
+            self.writer.write(
+                key,
+                schemas.schema_for(found.kind),
+                payload,
+                log_ns,
+                publish_ns,
+                sequence & 0xFFFFFFFF,
+            )
+        except Exception as exc:
+            self.recorder_lost += 1
+            self.service.count("recorder_lost")
+            log.error("write_failed key=%s bytes=%d error=%r", key, len(payload), exc)
+            return
+        self.service.count("written")
+        if found.kind == schemas.RAW_KIND:
+            self.raw += 1
+            self.service.count("raw")
+            return
+        body = found.body
+        assert body is not None
+        if found.kind in schemas.COUNTER_KINDS:
+            gaps = self.lost_samples.get(key)
+            if gaps is None:
+                gaps = self.lost_samples[key] = schemas.CounterGaps()
+            lost = gaps.update(body.get("counter"))
+            if lost:
+                self.service.count("lost_samples", lost)
+                log.warning("counter_gap key=%s lost_samples=%d", key, lost)
+        elif found.kind == "pose":
+            self._record_foxglove(key, body, publish_ns)
+
+    def _record_foxglove(self, key: str, body: dict[str, Any], publish_ns: int) -> None:
+        topic = key + schemas.FOXGLOVE_TOPIC_SUFFIX
+        for stamp, encoded in schemas.pose_in_frame(body):
+            try:
+                self.writer.write(topic, schemas.POSE_IN_FRAME, encoded, stamp, publish_ns)
+            except Exception as exc:
+                log.error("write_failed key=%s error=%r", topic, exc)
+
+    def _on_error(self, sample: zenoh.Sample, exc: BaseException) -> None:
+        self.recorder_lost += 1
+        self.service.count("recorder_lost")
+        log.error("record_failed key=%s error=%r", sample.key_expr, exc, exc_info=exc)
+
+    def details(self) -> dict[str, Any]:
+        """Status details: current file, files, per-key counters, losses."""
+        current = self.writer.current_path
+        per_key: dict[str, dict[str, int]] = {}
+        for key, counters in list(self.writer.topics.items()):
+            entry = {"messages": counters.messages, "bytes": counters.bytes}
+            gaps = self.lost_samples.get(key)
+            if gaps is not None:
+                entry["lost_samples"] = gaps.lost
+            per_key[key] = entry
+        return {
+            "key_expr": self.key_expr,
+            "out_dir": str(self.writer.out_dir),
+            "current_file": str(current) if current is not None else "",
+            "files": len(self.writer.files),
+            "messages": self.writer.messages,
+            "raw": self.raw,
+            "recorder_lost": self.recorder_lost,
+            "keys": per_key,
+        }
+
+
+def run(
+    service: Service,
+    out_dir: Path,
+    key_expr: str,
+    *,
+    chunk_bytes: int,
+    chunk_seconds: float,
+    rotate_bytes: int,
+    rotate_seconds: float,
+    queue: int = DEFAULT_QUEUE,
+    fsync: bool = False,
+) -> int:
+    """Record until SIGINT/SIGTERM; files are closed with their summary on the way out."""
+    writer = mcapio.RecordingWriter(
+        out_dir,
+        chunk_bytes=chunk_bytes,
+        chunk_seconds=chunk_seconds,
+        rotate_bytes=rotate_bytes,
+        rotate_seconds=rotate_seconds,
+        metadata={
+            "namespace": service.namespace,
+            "key_expr": key_expr,
+            "instance": service.instance,
+        },
+        fsync=fsync,
+    )
+    with service:
+        recorder = Recorder(service, writer, key_expr, queue=queue)
+        recorder.start()
+        service.wait()
+    return 0
