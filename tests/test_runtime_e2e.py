@@ -17,14 +17,14 @@ pytestmark = pytest.mark.e2e
 
 
 def status_entries(endpoint):
+    """What `magstep status --json` lists; empty while the bus is not reachable yet."""
     out = subprocess.run(
         magstep_command("status", "--connect", endpoint, "--json"),
         capture_output=True,
         text=True,
         timeout=30,
-        check=True,
     )
-    return json.loads(out.stdout)
+    return json.loads(out.stdout) if out.returncode == 0 else []
 
 
 def by_service(entries):
