@@ -33,7 +33,7 @@ BLOCKING_STREAMS = ("imu", "mag/raw", "mag/corrected", "pose")
 
 
 def make_config(
-    mode: str = "peer",
+    mode: str | None = None,
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
     config_file: str | None = None,
@@ -41,11 +41,14 @@ def make_config(
 ) -> zenoh.Config:
     """A zenoh Config: from ``config_file`` (json5) if given, then mode and endpoints on top.
 
-    ``listen``/``connect`` None means the loopback defaults for peers (listen on a free port,
-    connect to the rendezvous); an empty list means none. Multicast scouting is off unless the
-    file turns it on.
+    Without a file, ``mode`` None means peer and ``listen``/``connect`` None mean the loopback
+    defaults (peers listen on a free port and connect to the rendezvous; a router listens on it);
+    an empty list means none. With a file, what is None is left as the file says. Multicast
+    scouting is off unless the file turns it on.
     """
-    if mode not in MODES:
+    if mode is None and not config_file:
+        mode = "peer"
+    if mode is not None and mode not in MODES:
         raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
     if config_file:
         if not os.path.exists(config_file):
@@ -54,9 +57,10 @@ def make_config(
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("mode", json.dumps(mode))
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
     if listen is None and not config_file:
-        listen = [DEFAULT_RENDEZVOUS] if mode == "router" else [DEFAULT_LISTEN]
+        listen = {"router": [DEFAULT_RENDEZVOUS], "client": []}.get(mode, [DEFAULT_LISTEN])
     if connect is None and not config_file:
         connect = [] if mode == "router" else [DEFAULT_RENDEZVOUS]
     if listen is not None:
@@ -98,10 +102,10 @@ def config_from_args(args: argparse.Namespace, default_mode: str = "peer") -> ze
     everything the router knows instead of a peer mesh that has not converged yet.
     """
     keys.validate_name(args.namespace, "namespace")
-    mode = args.mode or default_mode
+    mode = args.mode or (None if args.zenoh_config else default_mode)
     return make_config(
         mode=mode,
-        listen=args.listen if args.listen is not None or mode != "client" else [],
+        listen=args.listen,
         connect=args.connect,
         config_file=args.zenoh_config,
     )

@@ -10,13 +10,15 @@ from services.runtime import Service
 
 def run_router(args: argparse.Namespace) -> int:
     """A zenoh router inside a magstep service (liveliness and status like any other)."""
-    listen = args.listen or [bus.DEFAULT_RENDEZVOUS]
     conf = bus.make_config(
-        mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config
+        mode=args.mode or "router",
+        listen=args.listen,
+        connect=args.connect,
+        config_file=args.zenoh_config,
     )
     service = Service("router", args, config=conf)
     with service:
-        service.log.info("routing listen=%s", ",".join(listen))
+        service.log.info("routing listen=%s", conf.get_json("listen/endpoints"))
         service.wait()
     return 0
 
