@@ -294,7 +294,9 @@ def walk(
 
     Footsteps lie on the polyline (`Gait.corner_deg`, `Gait.stride_m`); each swing travels the
     straight chord between footsteps; the stance heading is the direction of the next chord
-    (the last: of the final chord), and the heading turns smoothly during the swing."""
+    (the last: of the final chord), and the heading turns smoothly during the swing. Pitch is
+    ENU pitch (body x above the horizon positive): negative at toe-off, positive before heel
+    strike, zero in stance; roll is zero throughout."""
     gait = (gait or Gait()).validated()
     rate = validate_rate(rate_hz)
     waypoints = np.asarray(waypoints_enu, dtype=float)

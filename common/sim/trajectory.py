@@ -14,8 +14,10 @@ so that the integration (`strapdown`)
     v_{k+1} = v_k + (R(q_k) f_k + g_n) dt
     p_{k+1} = p_k + (v_k + v_{k+1}) dt / 2
 
-returns attitude and velocity to rounding error, and position to the trapezoid error of a smooth
-velocity (sub-micrometre for the walks here, since acceleration vanishes at every stance).
+returns attitude and velocity to rounding error (< 1e-14 rad, < 1e-11 m/s), and position to the
+trapezoid error of the smooth velocity: within a swing at most about dt²/12 times the change of
+acceleration (0.3 mm at 100 Hz, 15 µm at 400 Hz), at each stance about 10 µm per step at 100 Hz
+(0.1 mm at the end of the 12 m walk; 8 nm at 400 Hz).
 """
 
 from __future__ import annotations
