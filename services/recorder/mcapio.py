@@ -113,6 +113,7 @@ class RecordingWriter:
         self.topics: dict[str, TopicCounters] = {}
         self.files: list[FileStats] = []
         self.messages = 0
+        self.flushed_messages = 0
         self._lock = threading.Lock()
         self._stream: BinaryIO | None = None
         self._writer: Writer | None = None
@@ -237,6 +238,7 @@ class RecordingWriter:
         if self.fsync:
             os.fsync(self._stream.fileno())
         self._chunk_pending = 0
+        self.flushed_messages = self.messages
         self.files[-1].chunks += 1
         if self._stream.tell() >= self.rotate_bytes:
             self._finish_file()
@@ -252,6 +254,7 @@ class RecordingWriter:
         self._stream.close()
         self._writer = self._stream = None
         self._chunk_pending = 0
+        self.flushed_messages = self.messages
         stats = self.files[-1]
         stats.closed = True
         log.info(

@@ -22,6 +22,7 @@ from services.recorder import mcapio, schemas
 log = logging.getLogger("magstep.replay")
 
 BUS_ENCODINGS = (schemas.MESSAGE_ENCODING, schemas.RAW_MESSAGE_ENCODING)
+MATCH_TIMEOUT_S = 3.0
 
 
 def parse_rate(text: str) -> float | None:
@@ -80,6 +81,18 @@ def key_matcher(expr: str | None) -> Callable[[str], bool] | None:
     return lambda topic: selector.intersects(zenoh.KeyExpr(topic))
 
 
+def _wait_matching(
+    publisher: zenoh.Publisher, timeout_s: float, stopping: Callable[[], bool]
+) -> float:
+    begin = time.monotonic()
+    while not publisher.matching_status.matching and not stopping():
+        waited = time.monotonic() - begin
+        if waited >= timeout_s:
+            return waited
+        time.sleep(0.01)
+    return time.monotonic() - begin
+
+
 def replay(
     session: zenoh.Session,
     path: Path,
@@ -88,8 +101,14 @@ def replay(
     key_expr: str | None = None,
     namespace: str | None = None,
     stopping: Callable[[], bool] = lambda: False,
+    match_timeout_s: float = MATCH_TIMEOUT_S,
 ) -> ReplayResult:
-    """Put the bus messages of ``path`` on ``session``; returns what was sent."""
+    """Put the bus messages of ``path`` on ``session``; returns what was sent.
+
+    Before the first message on a key, wait up to ``match_timeout_s`` for a subscriber to be known
+    (a fresh session learns of remote subscribers shortly after it opens); the timing is shifted by
+    that wait.
+    """
     reader, selected = bus_messages(path, key_matcher(key_expr))
     publishers: dict[str, zenoh.Publisher] = {}
     per_key: dict[str, int] = {}
@@ -112,6 +131,10 @@ def replay(
             publisher = publishers[key] = session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
+            waited = _wait_matching(publisher, match_timeout_s, stopping)
+            start += waited
+            if waited >= match_timeout_s:
+                log.warning("no_subscriber key=%s after_s=%.1f; sending anyway", key, waited)
         publisher.put(message.data)
         per_key[key] = per_key.get(key, 0) + 1
         sent += 1

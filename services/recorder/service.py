@@ -158,6 +158,7 @@ class Recorder:
             "current_file": str(current) if current is not None else "",
             "files": len(self.writer.files),
             "messages": self.writer.messages,
+            "messages_in_closed_chunks": self.writer.flushed_messages,
             "raw": self.raw,
             "recorder_lost": self.recorder_lost,
             "keys": per_key,
