@@ -72,7 +72,9 @@ def from_axis_angle(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(0.5 * angle), np.sin(0.5 * angle) * axis], axis=-1)
 
 
-def from_yaw_pitch_roll(yaw_rad, pitch_rad, roll_rad) -> np.ndarray:
+def from_yaw_pitch_roll(
+    yaw_rad: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarray
+) -> np.ndarray:
     """q = Rz(yaw) ⊗ Ry(-pitch) ⊗ Rx(roll): ENU yaw from east counter-clockwise, pitch positive
     with the body x axis above the horizon, roll about body x (right-handed)."""
     yaw = np.asarray(yaw_rad, dtype=float)
