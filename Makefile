@@ -1,35 +1,15 @@
-# One virtual environment for everything; every target installs what it needs first.
-VENV ?= .venv
-PY := $(VENV)/bin/python
-BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+# Shortcuts for bootstrap.py, which needs nothing but Python 3.11+ and pip.
+.PHONY: install run test lint bench clean
 
-.PHONY: install run test lint format bench clean
-
-$(STAMP): pyproject.toml
-	python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
-	touch $(STAMP)
-
-install: $(STAMP)
-
-run: $(STAMP)
-	$(BIN)/magstep up
-
-test: $(STAMP)
-	$(PY) -m pytest -q -ra
-
-lint: $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
-
-format: $(STAMP)
-	$(BIN)/ruff check --fix .
-	$(BIN)/ruff format .
-
-bench: $(STAMP)
-	for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
-
+install:
+	python3 bootstrap.py install
+run:
+	python3 bootstrap.py run
+test:
+	python3 bootstrap.py test
+lint:
+	python3 bootstrap.py lint
+bench:
+	python3 bootstrap.py bench
 clean:
-	rm -rf $(VENV) .pytest_cache build *.egg-info
+	rm -rf .venv .pytest_cache build *.egg-info
