@@ -9,6 +9,7 @@ import sys
 
 SERVICE_CLIS = (
     "services.status",
+    "services.watch",
     "services.acquisition.cli",
     "services.calibration.cli",
     "services.navigation.cli",

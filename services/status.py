@@ -1,18 +1,16 @@
-"""`magstep status`, `magstep tap`: who is up on the bus, with their counters; a live key dump."""
+"""`magstep status`: who is up on the bus, on which host, with their counters."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import threading
 import time
 from typing import Any
 
 import zenoh
 
 from common import bus, keys, messages
-from services.runtime import Service, add_service_arguments
 
 MAIN_COUNTERS = ("received", "published", "rejected", "lost_samples")
 
@@ -112,48 +110,10 @@ def run_status(args: argparse.Namespace) -> int:
     return 0
 
 
-def _jsonable(message: messages.Message) -> dict[str, Any]:
-    out: dict[str, Any] = {"type": message.KIND}
-    for spec in messages.FIELDS[message.KIND]:
-        value = getattr(message, spec.name)
-        out[spec.name] = value.tolist() if hasattr(value, "tolist") else value
-    return out
-
-
-def run_tap(args: argparse.Namespace) -> int:
-    """A service that prints every valid message on a key expression as one JSON line.
-
-    Malformed payloads are counted as rejected (and logged), never printed, never fatal.
-    """
-    service = Service("tap", args)
-    printed = threading.Event()
-    lock = threading.Lock()
-
-    def on_message(key: str, message: messages.Message) -> None:
-        with lock:
-            print(json.dumps({"key": key, **_jsonable(message)}), flush=True)
-            service.count("printed")
-            if args.count and service.counters().get("printed", 0) >= args.count:
-                printed.set()
-                service.stop()
-
-    with service:
-        service.subscribe(args.key, on_message, kind="any")
-        service.wait(args.duration or None)
-    return 0
-
-
 def register(commands: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
-    """`magstep status` and `magstep tap`."""
+    """`magstep status`."""
     p = commands.add_parser("status", help="list live services and their counters")
     bus.add_bus_arguments(p)
     p.add_argument("--json", action="store_true", help="print JSON for scripts")
     p.add_argument("--timeout", type=float, default=0.8, help="seconds to wait for answers")
     p.set_defaults(func=run_status)
-
-    p = commands.add_parser("tap", help="print every message on a key expression as JSON lines")
-    add_service_arguments(p)
-    p.add_argument("key", nargs="?", default="magstep/**", help="key expression")
-    p.add_argument("--count", type=int, default=0, help="stop after this many messages")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
-    p.set_defaults(func=run_tap)
