@@ -38,6 +38,11 @@ def parse_rate(text: str) -> float | None:
     return rate
 
 
+def due_offset_s(publish_ns: int, first_publish_ns: int, rate: float) -> float:
+    """Seconds after the replay's start at which a message is due: its original offset / rate."""
+    return max(0.0, (publish_ns - first_publish_ns) / 1e9 / rate)
+
+
 def retarget(topic: str, namespace: str | None) -> str:
     """The topic with its first chunk (the namespace it was recorded under) replaced."""
     if namespace is None:
@@ -121,7 +126,7 @@ def replay(
         if rate is not None:
             if first_publish is None:
                 first_publish = message.publish_time_ns
-            due = start + (message.publish_time_ns - first_publish) / 1e9 / rate
+            due = start + due_offset_s(message.publish_time_ns, first_publish, rate)
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
