@@ -8,6 +8,7 @@ wildcards, ``$``, ``#``, ``?`` or white space, so a name can never widen a subsc
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 
 DEFAULT_NAMESPACE = "magstep"
 
@@ -48,34 +49,29 @@ def device_prefix(ns: str, dev: str) -> str:
     return f"{validate_name(ns, 'namespace')}/dev/{validate_name(dev, 'device name')}"
 
 
-def imu(ns: str, dev: str) -> str:
-    """Inertial samples of one device."""
-    return f"{device_prefix(ns, dev)}/imu"
+def device_key(ns: str, dev: str, stream: str) -> str:
+    """``{ns}/dev/{dev}/{stream}`` for one of DEVICE_STREAMS (``calibration/session`` too)."""
+    if stream not in DEVICE_STREAMS and stream != "calibration/session":
+        raise KeyNameError(f"unknown stream {stream!r}; one of {', '.join(DEVICE_STREAMS)}")
+    return f"{device_prefix(ns, dev)}/{stream}"
 
 
-def mag_raw(ns: str, dev: str) -> str:
-    """Raw magnetometer samples, device units."""
-    return f"{device_prefix(ns, dev)}/mag/raw"
+def _stream(stream: str, doc: str) -> Callable[[str, str], str]:
+    def key(ns: str, dev: str) -> str:
+        return device_key(ns, dev, stream)
+
+    key.__doc__ = doc
+    return key
 
 
-def mag_corrected(ns: str, dev: str) -> str:
-    """Magnetometer samples after the active calibration."""
-    return f"{device_prefix(ns, dev)}/mag/corrected"
-
-
-def pose(ns: str, dev: str) -> str:
-    """Navigation output of one device."""
-    return f"{device_prefix(ns, dev)}/pose"
-
-
-def calibration(ns: str, dev: str) -> str:
-    """Queryable with the device's calibration fits."""
-    return f"{device_prefix(ns, dev)}/calibration"
-
-
-def calibration_session(ns: str, dev: str) -> str:
-    """Queryable controlling calibration sessions (start, status, stop)."""
-    return f"{calibration(ns, dev)}/session"
+imu = _stream("imu", "Inertial samples of one device.")
+mag_raw = _stream("mag/raw", "Raw magnetometer samples, device units.")
+mag_corrected = _stream("mag/corrected", "Magnetometer samples after the active calibration.")
+pose = _stream("pose", "Navigation output of one device.")
+calibration = _stream("calibration", "Queryable with the device's calibration fits.")
+calibration_session = _stream(
+    "calibration/session", "Queryable controlling calibration sessions (start, status, stop)."
+)
 
 
 def all_devices(ns: str, stream: str) -> str:
@@ -90,25 +86,26 @@ def everything(ns: str) -> str:
     return f"{validate_name(ns, 'namespace')}/**"
 
 
-def alive(ns: str, service: str, instance: str) -> str:
-    """Liveliness token of one running service instance."""
+def _service_key(kind: str, ns: str, service: str, instance: str) -> str:
     return (
-        f"{validate_name(ns, 'namespace')}/alive/{validate_name(service, 'service name')}/"
+        f"{validate_name(ns, 'namespace')}/{kind}/{validate_name(service, 'service name')}/"
         f"{validate_name(instance, 'instance name')}"
     )
+
+
+def alive(ns: str, service: str, instance: str) -> str:
+    """Liveliness token of one running service instance."""
+    return _service_key("alive", ns, service, instance)
+
+
+def status(ns: str, service: str, instance: str) -> str:
+    """Status queryable of one running service instance."""
+    return _service_key("status", ns, service, instance)
 
 
 def all_alive(ns: str) -> str:
     """Expression matching every liveliness token of a namespace."""
     return f"{validate_name(ns, 'namespace')}/alive/**"
-
-
-def status(ns: str, service: str, instance: str) -> str:
-    """Status queryable of one running service instance."""
-    return (
-        f"{validate_name(ns, 'namespace')}/status/{validate_name(service, 'service name')}/"
-        f"{validate_name(instance, 'instance name')}"
-    )
 
 
 def all_status(ns: str) -> str:

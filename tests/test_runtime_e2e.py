@@ -108,20 +108,15 @@ def test_sigterm_stops_a_service_cleanly(tmp_path):
 
 def test_status_says_when_the_bus_is_unreachable_or_empty():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    out = subprocess.run(
-        magstep_command("status", "--connect", endpoint),
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+
+    def status():
+        command = magstep_command("status", "--connect", endpoint)
+        return subprocess.run(command, capture_output=True, text=True, timeout=30)
+
+    out = status()
     assert out.returncode == 1
     assert "cannot reach the bus" in out.stderr and endpoint in out.stderr
     with zenoh.open(bus.make_config(mode="router", listen=[endpoint], connect=[])):
-        out = subprocess.run(
-            magstep_command("status", "--connect", endpoint),
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
+        out = status()
     assert out.returncode == 0
     assert "no magstep service is up" in out.stdout
