@@ -32,7 +32,7 @@ def levenberg_marquardt(
     tolerance: float = 1e-10,
     damping: float = 1e-3,
 ) -> LeastSquaresResult:
-    """Minimise ½‖r(x)‖² where `fun(x)` returns (r, J); stops on relative step or cost < tolerance."""
+    """Minimise ½‖r(x)‖², `fun(x)` returning (r, J); stops on relative step or cost < tolerance."""
     x = np.asarray(x0, dtype=float).copy()
     r, jac = fun(x)
     cost = 0.5 * float(r @ r)

@@ -36,7 +36,7 @@ def field_enu(field_ut: float, inclination_deg: float, declination_deg: float) -
 def random_distortion(
     rng: np.random.Generator, hard_iron_max_ut: float = 40.0, soft_iron_max: float = 0.2
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Hard iron uniform in ±hard_iron_max_ut per axis, F = I + E with E uniform in ±soft_iron_max."""
+    """Hard iron uniform in ±hard_iron_max_ut per axis; F = I + E, E uniform in ±soft_iron_max."""
     hard_iron = rng.uniform(-hard_iron_max_ut, hard_iron_max_ut, 3)
     soft_iron = np.eye(3) + rng.uniform(-soft_iron_max, soft_iron_max, (3, 3))
     return hard_iron, soft_iron
