@@ -1,7 +1,136 @@
-"""Command-line entry points of this service (registered by services.cli)."""
+"""`magstep navigate FILE|serve` and `magstep report nav FILE`."""
+
+from __future__ import annotations
 
 import argparse
+import json
+import logging
+import sys
+
+log = logging.getLogger("magstep.navigation")
+
+
+def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options shared by the offline and live navigator (the defaults serve every recording)."""
+    group = parser.add_argument_group("filter")
+    group.add_argument(
+        "--detector", choices=("shoe", "angular_rate", "moving_variance"), default="shoe"
+    )
+    group.add_argument("--threshold", type=float, help="stance detector threshold (fixed)")
+    group.add_argument("--fixed-threshold", action="store_true", help="no gait-adaptive threshold")
+    group.add_argument("--field-ut", type=float, help="expected field magnitude (mag units)")
+    group.add_argument("--inclination-deg", type=float, default=0.0)
+    group.add_argument("--declination-deg", type=float, default=0.0)
+    group.add_argument("--no-mag-gate", action="store_true", help="use every stance's field")
+
+
+def params_from_args(args: argparse.Namespace, mag: bool):
+    from common.ins.filter import NavParams
+
+    params = NavParams(
+        detector=args.detector,
+        mag=mag,
+        field_ut=args.field_ut,
+        inclination_deg=args.inclination_deg,
+        declination_deg=args.declination_deg,
+        mag_gate=not args.no_mag_gate,
+    )
+    if args.threshold is not None:
+        params = params.with_(threshold=args.threshold)
+    if args.fixed_threshold:
+        params = params.with_(auto_threshold=False)
+    return params
+
+
+def _navigate_file(args: argparse.Namespace) -> int:
+    from common.ins.filter import navigate
+    from services.navigation.files import InputError, read_foot_csv, write_track_csv
+
+    try:
+        recording = read_foot_csv(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
+    except InputError as exc:
+        print(f"magstep navigate: {exc}", file=sys.stderr)
+        return 2
+    if args.mag and recording.mag is None:
+        print(f"magstep navigate: {args.file}: --mag needs columns mx,my,mz", file=sys.stderr)
+        return 2
+    params = params_from_args(args, mag=args.mag)
+    track = navigate(
+        recording.t, recording.acc, recording.gyr, recording.mag if args.mag else None, params
+    )
+    if len(track.t) == 0:
+        print(f"magstep navigate: {args.file}: no usable samples", file=sys.stderr)
+        return 2
+    summary = {"file": str(args.file), **track.summary()}
+    if args.out:
+        try:
+            write_track_csv(args.out, track)
+        except OSError as exc:
+            print(f"magstep navigate: cannot write {args.out}: {exc}", file=sys.stderr)
+            return 2
+        summary["track_csv"] = str(args.out)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        end = summary["end_point_m"]
+        print(f"file               {summary['file']}")
+        print(f"samples            {summary['samples']} over {summary['duration_s']:.1f} s")
+        print(f"distance walked    {summary['distance_walked_m']:.2f} m")
+        print(f"end point          x={end[0]:.3f} y={end[1]:.3f} z={end[2]:.3f} m")
+        print(f"end from start     {summary['end_distance_from_start_m']:.3f} m (horizontal)")
+        print(f"steps              {summary['steps']}")
+        print(f"mounting           {summary['mounting']}")
+        skipped = ("file", "samples", "duration_s", "distance_walked_m", "end_point_m")
+        others = {k: v for k, v in summary.items() if k not in skipped}
+        print("counters           " + " ".join(f"{k}={v}" for k, v in others.items()))
+    return 0
+
+
+def _navigate(args: argparse.Namespace) -> int:
+    if args.file == "serve":
+        from services.navigation.service import run_service
+
+        return run_service(args)
+    return _navigate_file(args)
+
+
+def _report_nav(args: argparse.Namespace) -> int:
+    from services.navigation.report import write_report
+
+    return write_report(args)
 
 
 def register(commands: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
-    """Add this service's sub-commands to `magstep` and its `magstep report` kinds."""
+    """Add `navigate` to `magstep` and `nav` to `magstep report`."""
+    nav = commands.add_parser(
+        "navigate",
+        help="foot-mounted INS on a recording (FILE) or live on the bus (serve)",
+        description="magstep navigate FILE [--mag] [--out TRACK.csv] [--json], "
+        "or magstep navigate serve [bus options]",
+    )
+    nav.add_argument("file", metavar="FILE|serve", help="foot CSV t,ax,ay,az,gx,gy,gz[,mx,my,mz]")
+    nav.add_argument("--mag", action="store_true", help="magnetometer heading updates")
+    nav.add_argument("--out", metavar="TRACK.csv", help="write the track")
+    nav.add_argument("--json", action="store_true", help="print the summary as JSON")
+    nav.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
+    nav.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
+    add_filter_arguments(nav)
+    try:
+        from services.navigation.service import add_service_arguments
+
+        add_service_arguments(nav)
+    except ImportError as exc:  # the bus foundation is not importable
+        log.debug("event=no_service_arguments reason=%s", exc)
+    nav.set_defaults(func=_navigate)
+
+    rep = reports.add_parser("nav", help="trajectory PNG: ZUPT only, raw and calibrated mag, truth")
+    rep.add_argument("file", metavar="FILE", help="foot CSV (with mx,my,mz for the mag tracks)")
+    rep.add_argument("--out", metavar="PNG", help="output path (default FILE stem + .nav.png)")
+    rep.add_argument("--truth", metavar="CSV", help="truth t,x,y (default NAME.truth.csv)")
+    rep.add_argument(
+        "--raw-mag", metavar="CSV", help="uncalibrated mx,my,mz (t,mx,my,mz) for the same samples"
+    )
+    rep.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
+    rep.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
+    add_filter_arguments(rep)
+    rep.set_defaults(func=_report_nav)

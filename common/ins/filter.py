@@ -1,0 +1,304 @@
+"""Foot-mounted navigation: streaming and batch interfaces over the compiled kernel.
+
+`Navigator.push(t, acc, gyr, mag)` takes one sample (or a block) and returns the navigation
+output of the samples completed so far (each sample completes half a detector window later);
+`Navigator.finish()` completes the rest. `navigate(t, acc, gyr, mag)` does the same over whole
+arrays. Both run the same kernel (common.ins.kernel), so they give identical results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.ins import kernel as K
+from common.ins.strapdown import STANDARD_GRAVITY_M_S2, normal_gravity_m_s2
+
+DETECTORS = {"shoe": 0, "angular_rate": 1, "moving_variance": 2}
+G_M_S2 = STANDARD_GRAVITY_M_S2
+MAX_WINDOW = 65
+
+
+@dataclass
+class NavParams:
+    """Filter, detector and gate parameters; the defaults serve every recording.
+
+    Noise densities are continuous-time (per √Hz), so they hold at any sample rate. The stance
+    detector's noise standard deviations set the scale of its statistic (Skog et al. 2010, eq. 8).
+    """
+
+    gravity_m_s2: float | None = None
+    latitude_deg: float = 45.0
+    height_m: float = 0.0
+    acc_noise: float = 0.1
+    gyro_noise: float = 0.002
+    acc_bias_rw: float = 1e-4
+    gyro_bias_rw: float = 1e-5
+    init_pos_std_m: float = 1e-4
+    init_vel_std_m_s: float = 1e-3
+    init_tilt_std_rad: float = math.radians(1.0)
+    init_yaw_std_rad: float = math.radians(10.0)
+    init_acc_bias_std: float = 0.05
+    init_gyro_bias_std: float = math.radians(0.5)
+    zupt_std_m_s: float = 0.007
+    zaru_std_rad_s: float = math.radians(1.0)
+    zaru: bool = False
+    detector: str = "shoe"
+    window: int = 0
+    window_s: float = 0.025
+    threshold: float = 3e4
+    detector_acc_std: float = 0.01
+    detector_gyro_std: float = math.radians(0.1)
+    auto_threshold: bool = True
+    auto_factor: float = 3.0
+    auto_memory_s: float = 0.5
+    auto_max: float = 1e6
+    align_max_s: float = 1.0
+    max_dt_s: float = 0.05
+    gap_factor: float = 1.6
+    min_swing_s: float = 0.15
+    mag: bool = False
+    field_ut: float | None = None
+    inclination_deg: float = 0.0
+    declination_deg: float = 0.0
+    mag_heading_std_rad: float = math.radians(3.0)
+    mag_norm_tolerance: float = 0.05
+    mag_inclination_tolerance_deg: float = 3.0
+    mag_gate_chi2: float = 9.0
+    mag_gate: bool = True
+    mag_min_samples: int = 5
+    min_stance_samples: int = 1
+
+    def with_(self, **changes) -> NavParams:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_array(self) -> np.ndarray:
+        """The kernel's parameter vector (layout in common.ins.kernel)."""
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {sorted(DETECTORS)}, not {self.detector!r}")
+        if self.window < 0 or (self.window > 0 and self.window % 2 == 0):
+            raise ValueError(f"window must be 0 (use window_s) or odd, not {self.window}")
+        if self.window > MAX_WINDOW:
+            raise ValueError(f"window must be at most {MAX_WINDOW} samples")
+        g = self.gravity_m_s2
+        if g is None:
+            g = normal_gravity_m_s2(self.latitude_deg, self.height_m)
+        p = np.zeros(K.N_PARAMS)
+        p[K.P_GRAVITY] = g
+        p[K.P_ACC_NOISE] = self.acc_noise
+        p[K.P_GYRO_NOISE] = self.gyro_noise
+        p[K.P_ACC_BIAS_RW] = self.acc_bias_rw
+        p[K.P_GYRO_BIAS_RW] = self.gyro_bias_rw
+        p[K.P_INIT_POS_STD] = self.init_pos_std_m
+        p[K.P_INIT_VEL_STD] = self.init_vel_std_m_s
+        p[K.P_INIT_TILT_STD] = self.init_tilt_std_rad
+        p[K.P_INIT_YAW_STD] = self.init_yaw_std_rad
+        p[K.P_INIT_ACC_BIAS_STD] = self.init_acc_bias_std
+        p[K.P_INIT_GYRO_BIAS_STD] = self.init_gyro_bias_std
+        p[K.P_ZUPT_STD] = self.zupt_std_m_s
+        p[K.P_ZARU_STD] = self.zaru_std_rad_s
+        p[K.P_ZARU_ON] = float(self.zaru)
+        p[K.P_DETECTOR] = DETECTORS[self.detector]
+        p[K.P_HALF_WINDOW] = self.window // 2 if self.window else -1
+        p[K.P_WINDOW_S] = self.window_s
+        p[K.P_MAX_HALF_WINDOW] = MAX_WINDOW // 2
+        p[K.P_THRESHOLD] = self.threshold
+        p[K.P_DET_ACC_STD] = self.detector_acc_std
+        p[K.P_DET_GYRO_STD] = self.detector_gyro_std
+        p[K.P_AUTO_THRESHOLD] = float(self.auto_threshold)
+        p[K.P_AUTO_MAX] = self.auto_max
+        p[K.P_AUTO_MEMORY_S] = self.auto_memory_s
+        p[K.P_AUTO_FACTOR] = self.auto_factor
+        p[K.P_ALIGN_MAX_S] = self.align_max_s
+        p[K.P_MAX_DT_S] = self.max_dt_s
+        p[K.P_GAP_FACTOR] = self.gap_factor
+        p[K.P_MIN_SWING_S] = self.min_swing_s
+        p[K.P_MAG_ON] = float(self.mag)
+        p[K.P_FIELD_UT] = self.field_ut if self.field_ut else 0.0
+        p[K.P_INCLINATION] = math.radians(self.inclination_deg)
+        p[K.P_DECLINATION] = math.radians(self.declination_deg)
+        p[K.P_MAG_STD] = self.mag_heading_std_rad
+        p[K.P_MAG_NORM_TOL] = self.mag_norm_tolerance
+        p[K.P_MAG_DIP_TOL] = math.radians(self.mag_inclination_tolerance_deg)
+        p[K.P_MAG_GATE_CHI2] = self.mag_gate_chi2
+        p[K.P_MAG_GATE_ON] = float(self.mag_gate)
+        p[K.P_MAG_MIN_SAMPLES] = self.mag_min_samples
+        p[K.P_MIN_STANCE_SAMPLES] = self.min_stance_samples
+        return p
+
+
+@dataclass
+class NavTrack:
+    """Navigation output, one row per accepted input sample (duplicates and bad rows dropped).
+
+    t (s); position (m, ENU from the start), velocity (m/s); quaternion wxyz body→ENU; yaw (rad,
+    ENU azimuth of body x); stance (bool); position/velocity/attitude standard deviations;
+    heading_update (bool, a magnetometer heading update was applied at that sample); statistic
+    (the stance detector's value).
+    """
+
+    t: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    quaternion: np.ndarray
+    yaw: np.ndarray
+    stance: np.ndarray
+    position_std: np.ndarray
+    velocity_std: np.ndarray
+    attitude_std: np.ndarray
+    heading_update: np.ndarray
+    statistic: np.ndarray
+    counters: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_rows(cls, rows: np.ndarray, counters: dict, info: dict) -> NavTrack:
+        return cls(
+            t=rows[:, K.O_T].copy(),
+            position=rows[:, K.O_POS : K.O_POS + 3].copy(),
+            velocity=rows[:, K.O_VEL : K.O_VEL + 3].copy(),
+            quaternion=rows[:, K.O_QUAT : K.O_QUAT + 4].copy(),
+            yaw=rows[:, K.O_YAW].copy(),
+            stance=rows[:, K.O_STANCE] > 0.5,
+            position_std=rows[:, K.O_POS_STD : K.O_POS_STD + 3].copy(),
+            velocity_std=rows[:, K.O_VEL_STD : K.O_VEL_STD + 3].copy(),
+            attitude_std=rows[:, K.O_ATT_STD : K.O_ATT_STD + 3].copy(),
+            heading_update=rows[:, K.O_HEADING_UPDATE] > 0.5,
+            statistic=rows[:, K.O_STATISTIC].copy(),
+            counters=counters,
+            info=info,
+        )
+
+    @property
+    def path_length_m(self) -> float:
+        """Distance walked (m): horizontal path through the positions at each stance onset.
+
+        Sampling the track once per step keeps the small corrections of the updates at stance
+        from adding to the length.
+        """
+        if len(self.t) < 2:
+            return 0.0
+        onsets = np.flatnonzero(self.stance[1:] & ~self.stance[:-1]) + 1
+        index = np.concatenate([[0], onsets, [len(self.t) - 1]])
+        xy = self.position[index, :2]
+        return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+
+    def summary(self) -> dict:
+        """Distance walked, end point, steps and the input/update counters."""
+        end = self.position[-1] if len(self.t) else np.zeros(3)
+        return {
+            "samples": int(len(self.t)),
+            "duration_s": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
+            "distance_walked_m": self.path_length_m,
+            "end_point_m": [float(v) for v in end],
+            "end_distance_from_start_m": float(np.hypot(end[0], end[1])),
+            "steps": int(self.counters.get("steps", 0)),
+            **{k: v for k, v in self.counters.items() if k != "steps"},
+            **self.info,
+        }
+
+
+class Navigator:
+    """Streaming navigation filter for one device.
+
+    push() accepts one sample or a block and returns the rows completed (as a NavTrack, possibly
+    empty); finish() completes the samples still waiting for their detector window.
+    """
+
+    def __init__(self, params: NavParams | None = None) -> None:
+        self.params = params or NavParams()
+        self._prm = self.params.to_array()
+        self._sf = np.zeros(K.N_FSTATE)
+        self._si = np.zeros(K.N_ISTATE, dtype=np.int64)
+        self._P = np.zeros((15, 15))
+        self._M = np.zeros((15, 15))
+        self._ring = np.zeros((MAX_WINDOW, K.N_RING))
+        self._out1 = np.zeros((1, K.N_OUT))
+        self._nan3 = np.full((1, 3), np.nan)
+        K.reset(self._prm, self._sf, self._si, self._P)
+
+    def reset(self) -> None:
+        """Forget everything: the next sample starts a new alignment at a new origin."""
+        K.reset(self._prm, self._sf, self._si, self._P)
+
+    def push_rows(self, t, acc, gyr, mag=None) -> np.ndarray:
+        """Raw form of push: returns the completed output rows (n, N_OUT) as one array."""
+        t = np.ascontiguousarray(np.atleast_1d(np.asarray(t, dtype=np.float64)))
+        acc = np.ascontiguousarray(np.asarray(acc, dtype=np.float64).reshape(-1, 3))
+        gyr = np.ascontiguousarray(np.asarray(gyr, dtype=np.float64).reshape(-1, 3))
+        n = t.shape[0]
+        if acc.shape[0] != n or gyr.shape[0] != n:
+            raise ValueError("t, acc and gyr must have the same number of samples")
+        if mag is None:
+            mag = self._nan3 if n == 1 else np.full((n, 3), np.nan)
+        else:
+            mag = np.ascontiguousarray(np.asarray(mag, dtype=np.float64).reshape(-1, 3))
+            if mag.shape[0] != n:
+                raise ValueError("mag must have the same number of samples as t")
+        out = self._out1 if n == 1 else np.empty((n, K.N_OUT))
+        rows = K.process(
+            self._prm, self._sf, self._si, self._P, self._M, self._ring,
+            t, acc, gyr, mag, out,
+        )  # fmt: skip
+        return out[:rows].copy()
+
+    def push(self, t, acc, gyr, mag=None) -> NavTrack:
+        """Feed one sample (t s, acc m/s², gyr rad/s, mag any unit or None) or a block."""
+        return NavTrack.from_rows(self.push_rows(t, acc, gyr, mag), self.counters(), self.info())
+
+    def finish_rows(self) -> np.ndarray:
+        out = np.empty((MAX_WINDOW, K.N_OUT))
+        rows = K.flush(self._prm, self._sf, self._si, self._P, self._M, self._ring, out)
+        return out[:rows].copy()
+
+    def finish(self) -> NavTrack:
+        """Complete the last samples (end of the recording)."""
+        return NavTrack.from_rows(self.finish_rows(), self.counters(), self.info())
+
+    def counters(self) -> dict:
+        """Input and update counters (name → count)."""
+        return {name: int(self._si[i]) for name, i in K.COUNTER_NAMES.items()}
+
+    def info(self) -> dict:
+        """Mounting detected at rest, heading source, the stance threshold in use, gravity."""
+        mounting = {1: "z_up", -1: "z_down"}.get(int(self._si[K.I_MOUNTING]), "unknown")
+        return {
+            "mounting": mounting,
+            "heading_from_mag": bool(self._si[K.I_HEADING_FROM_MAG]),
+            "stance_threshold": float(self._sf[K.S_THRESHOLD]),
+            "gravity_m_s2": float(self._prm[K.P_GRAVITY]),
+            "mag_heading": bool(self.params.mag),
+        }
+
+    @property
+    def state(self) -> dict:
+        """Current nominal state: position, velocity, quaternion, biases."""
+        sf = self._sf
+        return {
+            "position": sf[K.S_POS : K.S_POS + 3].copy(),
+            "velocity": sf[K.S_VEL : K.S_VEL + 3].copy(),
+            "quaternion": sf[K.S_QUAT : K.S_QUAT + 4].copy(),
+            "acc_bias": sf[K.S_ACC_BIAS : K.S_ACC_BIAS + 3].copy(),
+            "gyro_bias": sf[K.S_GYRO_BIAS : K.S_GYRO_BIAS + 3].copy(),
+            "covariance": self._P.copy(),
+        }
+
+    @property
+    def aligned(self) -> bool:
+        return int(self._si[K.I_PHASE]) == 2
+
+    @property
+    def last_time(self) -> float:
+        return float(self._sf[K.S_LAST_T])
+
+
+def navigate(t, acc, gyr, mag=None, params: NavParams | None = None) -> NavTrack:
+    """Batch navigation over whole arrays (same result as streaming the samples one by one)."""
+    nav = Navigator(params)
+    rows = nav.push_rows(t, acc, gyr, mag)
+    tail = nav.finish_rows()
+    return NavTrack.from_rows(np.vstack([rows, tail]), nav.counters(), nav.info())

@@ -1,0 +1,119 @@
+"""Reading foot-mounted IMU recordings and writing tracks (the CSV formats of the command line)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.ins.filter import NavTrack
+
+REQUIRED_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
+MAG_COLUMNS = ("mx", "my", "mz")
+TRACK_COLUMNS = (
+    "t", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "yaw", "stance",
+)  # fmt: skip
+ACC_UNITS = {"m/s2": 1.0, "g": 9.80665}
+GYRO_UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180.0}
+MIN_SAMPLES = 20
+
+
+class InputError(Exception):
+    """A recording that cannot be navigated: the message says what is wrong and where."""
+
+
+@dataclass
+class ImuRecording:
+    """t (s), acc (n,3) m/s², gyr (n,3) rad/s, mag (n,3) or None, in the sensor's axes."""
+
+    t: np.ndarray
+    acc: np.ndarray
+    gyr: np.ndarray
+    mag: np.ndarray | None
+    source: str
+
+
+def read_foot_csv(
+    path: str | pathlib.Path, acc_unit: str = "m/s2", gyro_unit: str = "rad/s"
+) -> ImuRecording:
+    """Read `t,ax,ay,az,gx,gy,gz[,mx,my,mz]` (header line, then numbers), converting units.
+
+    Raises InputError for a missing file, missing columns, a non-numeric value (with its line
+    number) or fewer than MIN_SAMPLES rows.
+    """
+    path = pathlib.Path(path)
+    if acc_unit not in ACC_UNITS:
+        raise InputError(f"unknown acceleration unit {acc_unit!r}; use one of {list(ACC_UNITS)}")
+    if gyro_unit not in GYRO_UNITS:
+        raise InputError(f"unknown angular-rate unit {gyro_unit!r}; use one of {list(GYRO_UNITS)}")
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            reader = csv.reader(handle)
+            header = next(reader, None)
+            if header is None:
+                raise InputError(f"{path}: empty file")
+            names = [h.strip().lower() for h in header]
+            missing = [c for c in REQUIRED_COLUMNS if c not in names]
+            if missing:
+                raise InputError(
+                    f"{path}: missing column(s) {', '.join(missing)}; header is {header}, "
+                    f"expected {','.join(REQUIRED_COLUMNS)}[,{','.join(MAG_COLUMNS)}]"
+                )
+            has_mag = all(c in names for c in MAG_COLUMNS)
+            wanted = list(REQUIRED_COLUMNS) + (list(MAG_COLUMNS) if has_mag else [])
+            index = [names.index(c) for c in wanted]
+            rows = []
+            for line_number, row in enumerate(reader, start=2):
+                if not row or all(not cell.strip() for cell in row):
+                    continue
+                try:
+                    rows.append([float(row[i]) for i in index])
+                except (ValueError, IndexError) as exc:
+                    raise InputError(
+                        f"{path}:{line_number}: not a row of numbers for {','.join(wanted)}: "
+                        f"{','.join(row)[:80]!r}"
+                    ) from exc
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a text CSV file ({exc.reason})") from exc
+    if len(rows) < MIN_SAMPLES:
+        raise InputError(f"{path}: {len(rows)} samples, at least {MIN_SAMPLES} are needed")
+    data = np.asarray(rows, dtype=np.float64)
+    if not np.all(np.isfinite(data[:, :7])):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(data[:, :7]), axis=1))[0])
+        raise InputError(f"{path}: non-finite value in data row {bad + 1}")
+    return ImuRecording(
+        t=data[:, 0],
+        acc=data[:, 1:4] * ACC_UNITS[acc_unit],
+        gyr=data[:, 4:7] * GYRO_UNITS[gyro_unit],
+        mag=data[:, 7:10] if has_mag else None,
+        source=str(path),
+    )
+
+
+def write_track_csv(path: str | pathlib.Path, track: NavTrack) -> None:
+    """Write TRACK_COLUMNS: t s, position m, velocity m/s, quaternion wxyz, yaw rad, stance 0/1."""
+    table = np.column_stack(
+        [
+            track.t,
+            track.position,
+            track.velocity,
+            track.quaternion,
+            track.yaw,
+            track.stance.astype(float),
+        ]
+    )
+    fmt = ["%.6f"] + ["%.5f"] * 6 + ["%.7f"] * 4 + ["%.5f", "%d"]
+    np.savetxt(path, table, delimiter=",", header=",".join(TRACK_COLUMNS), comments="", fmt=fmt)
+
+
+def read_truth(path: str | pathlib.Path) -> np.ndarray | None:
+    """The `NAME.truth.csv` (t,x,y) next to a recording, or None."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        return None
+    return np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
