@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
+import signal
 import sys
+import tempfile
+import threading
 from typing import Any, TextIO
 
 from common.mt.commands import describe_message
@@ -73,6 +78,62 @@ def _mt_decode(args: argparse.Namespace) -> int:
     return 0
 
 
+def _emulate(args: argparse.Namespace) -> int:
+    from services.acquisition import emulator
+
+    log = logging.getLogger("magstep.emulator")
+    try:
+        device_id = int(args.device_id, 16)
+        motion = emulator.MotionSettings(
+            scenario=args.scenario, seed=args.seed, noise=not args.no_noise
+        )
+        device = emulator.EmulatedMTi(
+            motion, emulator.DeviceIdentity(device_id=device_id), baud=args.baud
+        )
+        device.motion  # noqa: B018 (builds the scenario now, so that bad settings fail here)
+    except ValueError as exc:
+        print(f"magstep emulate: {exc}", file=sys.stderr)
+        return 2
+    faults = emulator.Faults(
+        drop_byte_probability=args.drop_bytes,
+        corrupt_checksum_probability=args.corrupt,
+        pause_every_s=args.pause_every,
+        pause_s=args.pause_s,
+        unplug_every_s=args.unplug_every,
+        unplug_s=args.unplug_s,
+        seed=args.seed,
+    )
+    link = args.link or os.path.join(tempfile.gettempdir(), f"magstep-mti-{os.getpid()}")
+    pty = emulator.PtyLink(device, link, faults)
+    stop = threading.Event()
+
+    def on_plug(slave: str) -> None:
+        print(f"emulated MTi on {link} -> {slave}", flush=True)
+        if args.path_file:
+            tmp = args.path_file + ".tmp"
+            with open(tmp, "w") as out:
+                out.write(link + "\n")
+            os.replace(tmp, args.path_file)
+
+    pty.on_plug = on_plug
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGUSR1, lambda *_: pty.request_unplug())
+    signal.signal(signal.SIGUSR2, lambda *_: pty.request_pause())
+    pty.run(stop.is_set)
+    log.info(
+        "stopped packets=%d unplugs=%d bytes_dropped=%d frames_corrupted=%d frames_dropped=%d",
+        device.packets, pty.unplugs, pty.bytes_dropped, pty.frames_corrupted, pty.frames_dropped,
+    )  # fmt: skip
+    return 0
+
+
+def _acquire(args: argparse.Namespace) -> int:
+    from services.acquisition import service
+
+    return service.run(args)
+
+
 def register(commands: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
     """Add this service's sub-commands to `magstep` and its `magstep report` kinds."""
     mt = commands.add_parser("mt", help="Xsens MT protocol tools")
@@ -81,3 +142,32 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     decode.add_argument("file", help="raw MT byte log")
     decode.add_argument("--json", action="store_true", help="one JSON object per frame")
     decode.set_defaults(func=_mt_decode)
+
+    from services.acquisition import emulator, service
+
+    emulate = commands.add_parser(
+        "emulate",
+        help="an emulated MTi on a pseudo-terminal",
+        description="An emulated MTi-G-710 on a pty reached through a symlink (--link). "
+        "SIGUSR1 unplugs it now (for --unplug-s), SIGUSR2 pauses its output (for --pause-s).",
+    )
+    emulate.add_argument("--link", help="symlink to the pty (default in the temp directory)")
+    emulate.add_argument("--path-file", help="write the symlink path to this file when ready")
+    emulate.add_argument("--scenario", choices=emulator.SCENARIOS, default="walk_rectangle")
+    emulate.add_argument("--seed", type=int, default=0, help="noise and distortion seed")
+    emulate.add_argument("--no-noise", action="store_true", help="exact sensor signals")
+    emulate.add_argument("--baud", type=int, default=115200, help="the device's baud rate")
+    emulate.add_argument("--device-id", default="077005A1", help="DeviceID in hex")
+    emulate.add_argument("--drop-bytes", type=float, default=0.0, help="P(a frame loses a byte)")
+    emulate.add_argument("--corrupt", type=float, default=0.0, help="P(bad checksum) per frame")
+    emulate.add_argument("--pause-every", type=float, default=0.0, help="pause period, s")
+    emulate.add_argument("--pause-s", type=float, default=0.5, help="pause length, s")
+    emulate.add_argument("--unplug-every", type=float, default=0.0, help="unplug period, s")
+    emulate.add_argument("--unplug-s", type=float, default=2.0, help="time unplugged, s")
+    emulate.set_defaults(func=_emulate)
+
+    acquire = commands.add_parser(
+        "acquire", help="publish imu and mag/raw from an MTi, the emulator or a replay"
+    )
+    service.add_arguments(acquire)
+    acquire.set_defaults(func=_acquire)

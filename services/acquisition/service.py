@@ -1,0 +1,286 @@
+"""The acquisition service: one device (serial, emulated or replayed) to ``imu`` and ``mag/raw``.
+
+Live devices are configured through :class:`MTDriver`; when the port goes away the service
+reconnects with a doubling backoff (0.1 s to 5 s) and configures the device again. Samples carry
+the unwrapped SampleTimeFine and PacketCounter and the host receive time; counter gaps are
+counted as ``lost_samples`` in the status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import threading
+import time
+from collections.abc import Iterable
+
+import numpy as np
+import serial
+
+from common import keys, messages
+from common.mt import mtdata2, tables
+from common.mt.mtdata2 import MTData2Decoder
+from common.mt.samples import Sample, SampleAssembler
+from services.acquisition import emulator
+from services.acquisition.driver import MTDriver
+from services.acquisition.replay import ReplayError, open_replay
+from services.runtime import Service
+
+PRECISIONS = {
+    "float32": mtdata2.FLOAT32,
+    "fp1220": mtdata2.FP1220,
+    "fp1632": mtdata2.FP1632,
+    "float64": mtdata2.FLOAT64,
+}
+MAX_INERTIAL_HZ = 400
+MAX_MAG_HZ = 100
+BACKOFF_MIN_S = 0.1
+BACKOFF_MAX_S = 5.0
+
+
+def validate_rate(rate_hz: int, maximum: int, what: str) -> int:
+    """A rate the MTi accepts: a divisor of its 2000 Hz base rate, at most ``maximum``."""
+    if not 1 <= rate_hz <= maximum or 2000 % rate_hz:
+        raise ValueError(f"{what} {rate_hz} Hz: must divide 2000 Hz and be at most {maximum} Hz")
+    return rate_hz
+
+
+def blocks(
+    device: str, samples: list[Sample]
+) -> tuple[messages.ImuBlock | None, messages.MagBlock | None]:
+    """The ``imu`` and ``mag/raw`` blocks of a batch of samples (None when a block is empty)."""
+    inertial = [s for s in samples if s.acc is not None and s.gyr is not None]
+    magnetic = [s for s in samples if s.mag is not None]
+    imu = mag = None
+    if inertial:
+        imu = messages.ImuBlock(
+            device=device,
+            t_device=np.array([s.t_device for s in inertial]),
+            counter=np.array([s.counter for s in inertial], dtype=np.int64),
+            t_host=np.array([s.t_host for s in inertial]),
+            acc=np.array([s.acc for s in inertial]),
+            gyr=np.array([s.gyr for s in inertial]),
+            delta_v=np.array([s.delta_v for s in inertial])
+            if all(s.delta_v is not None for s in inertial)
+            else None,
+            delta_q=np.array([s.delta_q for s in inertial])
+            if all(s.delta_q is not None for s in inertial)
+            else None,
+            status=np.array([s.status for s in inertial], dtype=np.int64)
+            if all(s.status is not None for s in inertial)
+            else None,
+        )
+    if magnetic:
+        mag = messages.MagBlock(
+            device=device,
+            t_device=np.array([s.t_device for s in magnetic]),
+            counter=np.array([s.counter for s in magnetic], dtype=np.int64),
+            t_host=np.array([s.t_host for s in magnetic]),
+            magnetic_field=np.array([s.mag for s in magnetic]),
+            unit="normalised",
+        )
+    return imu, mag
+
+
+class Acquisition:
+    """The service's work: read samples from the source, publish them, keep the counters."""
+
+    def __init__(self, service: Service, args: argparse.Namespace) -> None:
+        self.service = service
+        self.args = args
+        self.name: str | None = args.name and keys.validate_name(args.name, "device name")
+        self._publishers: dict[str, object] = {}
+        self.info: dict[str, object] = {"source": args.device}
+        service.add_details(lambda: dict(self.info))
+        self._assembler_counts = {"lost_samples": 0, "duplicates": 0, "resets": 0}
+
+    def _publish(self, samples: list[Sample]) -> None:
+        if not samples or self.name is None:
+            return
+        if not self._publishers:
+            ns = self.service.namespace
+            self._publishers["imu"] = self.service.publisher(keys.imu(ns, self.name))
+            self._publishers["mag"] = self.service.publisher(keys.mag_raw(ns, self.name))
+            self.info["device"] = self.name
+        try:
+            imu, mag = blocks(self.name, samples)
+        except (ValueError, messages.PayloadError) as exc:
+            self.service.count("rejected", len(samples))
+            self.service.log.warning("samples_rejected n=%d reason=%s", len(samples), exc)
+            return
+        for kind, block in (("imu", imu), ("mag", mag)):
+            if block is None:
+                continue
+            try:
+                self._publishers[kind].put(block)
+            except messages.PayloadError as exc:
+                self.service.count("rejected", len(block))
+                self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
+        self.service.count("samples", len(samples))
+
+    def _count_assembler(self, assembler: SampleAssembler) -> None:
+        for counter in self._assembler_counts:
+            value = getattr(assembler, counter)
+            delta = value - self._assembler_counts[counter]
+            if delta:
+                self.service.count(counter, delta)
+                self._assembler_counts[counter] = value
+
+    # live ------------------------------------------------------------------------------
+    def output_configuration(self) -> list:
+        precision = PRECISIONS[self.args.precision]
+        rate = validate_rate(self.args.rate, MAX_MAG_HZ, "--rate")
+        inertial = validate_rate(
+            self.args.inertial_rate or rate, MAX_INERTIAL_HZ, "--inertial-rate"
+        )
+        return emulator.default_output(rate, inertial, precision)
+
+    def run_live(self, device: str) -> None:
+        driver = MTDriver(
+            device,
+            baud=self.args.baud,
+            output=self.output_configuration(),
+            find_baud=not self.args.no_baud_search,
+        )
+        assembler = SampleAssembler()
+        decoder = MTData2Decoder()
+        stopping = self.service.stopping
+        backoff = BACKOFF_MIN_S
+        connections = 0
+        bad_frames_before = 0
+        while not stopping.is_set():
+            try:
+                info = driver.start()
+                connections += 1
+                if connections > 1:
+                    self.service.count("reconnects")
+                backoff = BACKOFF_MIN_S
+                if self.name is None:
+                    self.name = info.name
+                self.info.update(
+                    device_id=info.name, product_code=info.product_code, firmware=info.firmware,
+                    baud=info.baud, state="measurement",
+                    output=[str(s) for s in driver.output],
+                )  # fmt: skip
+                self.service.log.info("measuring device=%s url=%s", self.name, driver.url)
+                pending: list[Sample] = []
+                while not stopping.is_set():
+                    frames = driver.read_data()
+                    t_host = time.time()
+                    for frame in frames:
+                        sample = assembler.add(decoder.decode(frame.payload), t_host)
+                        if sample is not None:
+                            pending.append(sample)
+                    if pending and (len(pending) >= self.args.block or not frames):
+                        self._publish(pending)
+                        pending = []
+                    self._count_assembler(assembler)
+                    bad = driver.parser.bad_frames
+                    if bad != bad_frames_before:
+                        self.service.count("bad_frames", bad - bad_frames_before)
+                        bad_frames_before = bad
+            except (serial.SerialException, OSError, ConnectionError, tables.MTDeviceError) as exc:
+                self.info["state"] = "disconnected"
+                self.service.count("disconnects")
+                self.service.log.warning(
+                    "device_lost url=%s reason=%s retry_s=%.1f", driver.url, exc, backoff
+                )
+                driver.close()
+                bad_frames_before = 0
+                stopping.wait(backoff)
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
+        driver.close()
+
+    # replay ----------------------------------------------------------------------------
+    def run_replay(self, path: str) -> None:
+        speed = None if self.args.fast else self.args.speed
+        batch = self.args.block if not self.args.fast else max(self.args.block, 1000)
+        source = open_replay(path, speed, batch)
+        if self.name is None:
+            self.name = source.device_name()
+        self.info.update(state="replaying", file=path)
+        assembler = getattr(source, "assembler", None)
+        for samples in source.batches(self.service.stopping.is_set):
+            self._publish(samples)
+            if assembler is not None:
+                self._count_assembler(assembler)
+        self.info["state"] = "finished"
+        self.service.log.info("replay_finished file=%s samples=%s", path, self.service.counters())
+
+
+def _start_embedded_emulator(
+    service: Service, args: argparse.Namespace
+) -> tuple[str, threading.Thread]:
+    directory = tempfile.mkdtemp(prefix="magstep-emulated-")
+    link = os.path.join(directory, "mti")
+    device = emulator.EmulatedMTi(emulator.MotionSettings(scenario=args.scenario), baud=args.baud)
+    pty = emulator.PtyLink(device, link)
+    thread = threading.Thread(
+        target=pty.run, args=(service.stopping.is_set,), name="emulator", daemon=True
+    )
+    thread.start()
+    deadline = time.monotonic() + 5.0
+    while not os.path.exists(link) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return link, thread
+
+
+def run(args: argparse.Namespace) -> int:
+    """`magstep acquire`: the exit status."""
+    service = Service("acquisition", args)
+    acquisition = Acquisition(service, args)
+    if args.device.startswith("replay:"):
+        try:
+            open_replay(args.device[len("replay:") :], None, 1)
+        except ReplayError as exc:
+            service.log.error("replay_unreadable reason=%s", exc)
+            return 2
+    else:
+        try:
+            acquisition.output_configuration()
+        except ValueError as exc:
+            service.log.error("bad_arguments reason=%s", exc)
+            return 2
+    with service:
+        if args.device.startswith("replay:"):
+            acquisition.run_replay(args.device[len("replay:") :])
+            if not args.exit_after_replay:
+                service.wait()
+        elif args.device == "emulate":
+            link, thread = _start_embedded_emulator(service, args)
+            acquisition.run_live(link)
+            thread.join(timeout=2.0)
+        else:
+            acquisition.run_live(args.device)
+    return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) -> None:
+    from services.runtime import add_service_arguments
+
+    add_service_arguments(parser)
+    parser.add_argument(
+        "--device",
+        required=True,
+        help="serial:///dev/ttyUSB0, a port path or pyserial URL, 'emulate', or replay:FILE "
+        "(.bin/.mtb MT byte log, or foot-walk .csv)",
+    )
+    parser.add_argument("--name", default=None, help="device name in keys (default DeviceID hex)")
+    parser.add_argument("--rate", type=int, default=100, help="output rate in Hz (magnetometer)")
+    parser.add_argument(
+        "--inertial-rate", type=int, default=None, help="acceleration/rate of turn Hz (<= 400)"
+    )
+    parser.add_argument("--precision", choices=sorted(PRECISIONS), default="float32")
+    parser.add_argument("--baud", type=int, default=tables.DEFAULT_BAUD, help="serial baud rate")
+    parser.add_argument("--no-baud-search", action="store_true", help="do not try other baud rates")
+    parser.add_argument("--block", type=int, default=1, help="samples per published message")
+    parser.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
+    parser.add_argument("--fast", action="store_true", help="replay as fast as possible")
+    parser.add_argument(
+        "--exit-after-replay", action="store_true", help="stop when the replay ends"
+    )
+    parser.add_argument(
+        "--scenario", choices=emulator.SCENARIOS, default="walk_rectangle",
+        help="motion of the embedded emulator (--device emulate)",
+    )  # fmt: skip

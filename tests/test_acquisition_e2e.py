@@ -1,0 +1,133 @@
+"""End to end: `magstep emulate` and `magstep acquire` as processes, a zenoh subscriber on loopback.
+
+The service configures the emulated MTi through pyserial on the pty; the subscriber receives the
+emulator's samples exactly (float32 values of the simulated motion at each packet counter); after
+an unplug the service reconnects by itself, the stream goes on, and the gap is counted.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import free_port, start_magstep, wait_until
+
+from common import bus, keys, messages
+from services.acquisition.emulator import MotionSettings, SimulatedMotion
+
+pytestmark = pytest.mark.e2e
+
+DEVICE = "077005A1"
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.imu: list[messages.ImuBlock] = []
+        self.mag: list[messages.MagBlock] = []
+
+    def on_imu(self, sample: zenoh.Sample) -> None:
+        block = messages.decode(bus.sample_bytes(sample), "imu")
+        with self.lock:
+            self.imu.append(block)
+
+    def on_mag(self, sample: zenoh.Sample) -> None:
+        block = messages.decode(bus.sample_bytes(sample), "mag")
+        with self.lock:
+            self.mag.append(block)
+
+    def counters(self, kind: str = "imu") -> np.ndarray:
+        with self.lock:
+            blocks = list(self.imu if kind == "imu" else self.mag)
+        if not blocks:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate([b.counter for b in blocks])
+
+
+def stop(process) -> None:
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=10)
+        except Exception:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=5)
+
+
+def query_status(session: zenoh.Session, instance: str) -> messages.Status | None:
+    for reply in session.get(keys.status("magstep", "acquisition", instance), timeout=5.0):
+        if reply.ok is not None:
+            return messages.decode(reply.ok.payload.to_bytes(), "status")
+    return None
+
+
+def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):
+    link = tmp_path / "mti"
+    path_file = tmp_path / "emulator.path"
+    emulate = start_magstep(
+        "emulate", "--link", str(link), "--path-file", str(path_file), "--scenario", "tumble",
+        "--seed", "3", "--unplug-s", "1.5", log_path=tmp_path / "emulate.log",
+    )  # fmt: skip
+    acquire = None
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
+    try:
+        assert wait_until(path_file.exists, 20), (tmp_path / "emulate.log").read_text()
+        assert path_file.read_text().strip() == str(link)
+        collector = Collector()
+        session.declare_subscriber(keys.imu("magstep", DEVICE), collector.on_imu)
+        session.declare_subscriber(keys.mag_raw("magstep", DEVICE), collector.on_mag)
+        acquire = start_magstep(
+            "acquire", "--device", f"serial://{link}", "--connect", router_endpoint,
+            "--listen", f"tcp/127.0.0.1:{free_port()}", "--instance", "e2e",
+            log_path=tmp_path / "acquire.log",
+        )  # fmt: skip
+        got = wait_until(lambda: len(collector.counters()) >= 200, 60)
+        assert got, (tmp_path / "acquire.log").read_text()
+
+        motion = SimulatedMotion(MotionSettings(scenario="tumble", seed=3), 100)
+        with collector.lock:
+            imu_blocks = list(collector.imu)
+            mag_blocks = list(collector.mag)
+        checked = 0
+        for block in imu_blocks:
+            assert block.device == DEVICE
+            for k, counter in enumerate(block.counter):
+                expected_acc = np.float32(motion.value("Acceleration", int(counter)))
+                expected_gyr = np.float32(motion.value("RateOfTurn", int(counter)))
+                assert np.array_equal(block.acc[k], expected_acc.astype(np.float64))
+                assert np.array_equal(block.gyr[k], expected_gyr.astype(np.float64))
+                checked += 1
+        for block in mag_blocks:
+            assert block.unit == "normalised"
+            for k, counter in enumerate(block.counter):
+                expected = np.float32(motion.value("MagneticField", int(counter)))
+                assert np.array_equal(block.magnetic_field[k], expected.astype(np.float64))
+        assert checked >= 200
+        counters = collector.counters()
+        assert np.all(np.diff(counters) >= 1)
+        t_device = np.concatenate([b.t_device for b in imu_blocks])
+        assert np.all(np.diff(t_device) > 0)
+
+        last_before = int(counters[-1])
+        os.kill(emulate.pid, signal.SIGUSR1)
+        resumed = wait_until(lambda: collector.counters()[-1] > last_before + 300, 60)
+        assert resumed, (tmp_path / "acquire.log").read_text()
+        counters = collector.counters()
+        steps = np.diff(counters)
+        assert np.all(steps >= 1)
+        gap = int(np.sum(steps - 1))
+        assert gap >= 100
+        status = wait_until(lambda: query_status(session, "e2e"), 20)
+        assert status is not None
+        assert status.counters.get("reconnects", 0) >= 1
+        assert status.counters.get("lost_samples", 0) == gap
+        assert status.details["device_id"] == DEVICE
+    finally:
+        session.close()
+        if acquire is not None:
+            stop(acquire)
+        stop(emulate)
