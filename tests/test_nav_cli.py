@@ -1,0 +1,105 @@
+"""`magstep navigate FILE` as a subprocess: summaries, track CSV, clear errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import PROJECT_ROOT, magstep_command, shared_data_path
+
+from services.navigation.files import TRACK_COLUMNS
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        magstep_command("navigate", *args), cwd=PROJECT_ROOT, capture_output=True, text=True,
+        timeout=240,
+    )  # fmt: skip
+
+
+def write_static_csv(path, n=400, rate=200.0, scale_acc=1.0, scale_gyr=1.0, mag=False):
+    rng = np.random.default_rng(3)
+    t = np.arange(n) / rate
+    acc = np.array([0.0, 0.0, 9.80665]) + 0.005 * rng.standard_normal((n, 3))
+    gyr = 0.0005 * rng.standard_normal((n, 3))
+    cols = [t, *(acc / scale_acc).T, *(gyr / scale_gyr).T]
+    header = "t,ax,ay,az,gx,gy,gz"
+    if mag:
+        cols += [np.full(n, 20.0), np.zeros(n), np.full(n, -40.0)]
+        header += ",mx,my,mz"
+    np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="")
+    return path
+
+
+def test_navigate_real_walk_writes_track_and_json(tmp_path):
+    source = shared_data_path("foot/ngimu-short-walk-loop.csv")
+    out = tmp_path / "track.csv"
+    result = run(str(source), "--out", str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert 20.0 < summary["distance_walked_m"] < 30.0
+    assert summary["end_distance_from_start_m"] < 0.25
+    assert summary["steps"] > 10
+    assert summary["duplicates"] > 0
+    header = out.read_text().splitlines()[0]
+    assert header == ",".join(TRACK_COLUMNS)
+    track = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert track.shape[1] == len(TRACK_COLUMNS)
+    assert np.allclose(track[-1, 1:3], summary["end_point_m"][:2], atol=1e-4)
+    assert set(np.unique(track[:, -1])) == {0.0, 1.0}
+
+
+def test_navigate_text_summary_and_units(tmp_path):
+    si = run(str(write_static_csv(tmp_path / "si.csv")), "--json")
+    g = run(
+        str(write_static_csv(tmp_path / "g.csv", scale_acc=9.80665, scale_gyr=np.pi / 180)),
+        "--json", "--acc-unit", "g", "--gyro-unit", "deg/s",
+    )  # fmt: skip
+    assert si.returncode == 0 and g.returncode == 0, si.stderr + g.stderr
+    a, b = json.loads(si.stdout), json.loads(g.stdout)
+    assert np.allclose(a["end_point_m"], b["end_point_m"], atol=1e-9)
+    text = run(str(tmp_path / "si.csv"))
+    assert text.returncode == 0
+    assert "distance walked" in text.stdout and "steps" in text.stdout
+
+
+def test_navigate_with_mag_column(tmp_path):
+    path = write_static_csv(tmp_path / "mag.csv", mag=True)
+    result = run(str(path), "--mag", "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["heading_from_mag"] is True
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (None, "no such file"),
+        ("t,ax,ay,az,gx,gy\n0,0,0,9.8,0,0\n", "missing column(s) gz"),
+        ("t,ax,ay,az,gx,gy,gz\n" + "0,0,0,9.8,0,0,0\n" * 30 + "0.1,x,0,9.8,0,0,0\n",
+         ":32: not a row of numbers"),
+        ("t,ax,ay,az,gx,gy,gz\n0,0,0,9.8,0,0,0\n", "at least 20 are needed"),
+        ("", "empty file"),
+    ],
+)  # fmt: skip
+def test_bad_input_fails_clearly(tmp_path, content, message):
+    path = tmp_path / "walk.csv"
+    if content is not None:
+        path.write_text(content)
+    result = run(str(path))
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_mag_requested_without_columns(tmp_path):
+    result = run(str(write_static_csv(tmp_path / "s.csv")), "--mag")
+    assert result.returncode != 0
+    assert "mx,my,mz" in result.stderr
+
+
+def test_unwritable_output(tmp_path):
+    result = run(str(write_static_csv(tmp_path / "s.csv")), "--out", str(tmp_path / "no/dir/t.csv"))
+    assert result.returncode != 0
+    assert "cannot write" in result.stderr
