@@ -1,0 +1,223 @@
+"""The navigation filter written plainly with NumPy matrices, one sample at a time.
+
+Same equations and defaults as the compiled kernel (common.ins.kernel) for clean input (strictly
+increasing time, no magnetometer): SHOE detector on a centred window, gait-adaptive threshold,
+alignment at rest, strapdown, F P Fᵀ + Q with dense 15×15 matrices, ZUPT (and ZARU). It is the
+baseline the benchmark compares against and a cross-check of the kernel in the tests.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.ins.filter import NavParams
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    pw, pv = p[0], p[1:]
+    qw, qv = q[0], q[1:]
+    return np.concatenate([[pw * qw - pv @ qv], pw * qv + qw * pv + np.cross(pv, qv)])
+
+
+def _quat_exp(theta: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(theta)
+    if angle < 1e-12:
+        return np.concatenate([[1.0], 0.5 * theta])
+    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * theta / angle])
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _normalize(q: np.ndarray) -> np.ndarray:
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def _euler_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return _normalize(
+        np.array(
+            [
+                cr * cp * cy + sr * sp * sy,
+                sr * cp * cy - cr * sp * sy,
+                cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy,
+            ]
+        )
+    )
+
+
+class ReferenceNavigator:
+    """Per-sample NumPy navigator; step() returns (t, position, velocity, q, stance) or None."""
+
+    def __init__(self, params: NavParams | None = None, rate_hz: float = 200.0) -> None:
+        self.p = params or NavParams()
+        prm = self.p.to_array()
+        self.g = prm[0]
+        h = self.p.window // 2 if self.p.window else int(round(0.5 * self.p.window_s * rate_hz))
+        self.h = h
+        self.buffer: list[np.ndarray] = []
+        self.phase = 0
+        self.align_acc = np.zeros(3)
+        self.align_n = 0
+        self.align_t0 = 0.0
+        self.prev_t = -np.inf
+        self.floor = 0.0
+        self.threshold = self.p.threshold
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.q = np.array([1.0, 0, 0, 0])
+        self.ba = np.zeros(3)
+        self.bg = np.zeros(3)
+        self.P = np.zeros((15, 15))
+        self.processed = 0
+
+    def _statistic(self, window: np.ndarray) -> float:
+        acc, gyr = window[:, 1:4], window[:, 4:7]
+        mean = acc.mean(axis=0)
+        direction = self.g * mean / np.linalg.norm(mean)
+        ta = np.sum((acc - direction) ** 2, axis=1) / self.p.detector_acc_std**2
+        tg = np.sum(gyr**2, axis=1) / self.p.detector_gyro_std**2
+        return float(np.mean(ta + tg))
+
+    def step(self, t: float, acc, gyr):
+        self.buffer.append(np.concatenate([[t], acc, gyr]))
+        if self._pushed - 1 < self.processed + self.h:
+            return None
+        return self._complete()
+
+    def finish(self) -> list:
+        out = []
+        while self.processed < self._pushed:
+            out.append(self._complete())
+        return out
+
+    @property
+    def _pushed(self) -> int:
+        return self._base + len(self.buffer)
+
+    _base = 0
+
+    def _complete(self):
+        c = self.processed
+        first = max(c - self.h, 0)
+        last = min(c + self.h, self._pushed - 1)
+        window = np.array(self.buffer[first - self._base : last - self._base + 1])
+        sample = self.buffer[c - self._base]
+        statistic = self._statistic(window)
+        self.processed += 1
+        drop = max(0, self.processed - self.h - self._base)
+        if drop:
+            del self.buffer[:drop]
+            self._base += drop
+        return self._navigate(sample, statistic)
+
+    def _navigate(self, sample: np.ndarray, statistic: float):
+        p = self.p
+        t, acc, gyr = sample[0], sample[1:4], sample[4:7]
+        dt = min(t - self.prev_t, p.max_dt_s) if self.phase > 0 else 0.0
+        self.prev_t = t
+        if p.auto_threshold:
+            self.floor = statistic if self.floor <= 0 else self.floor * math.exp(
+                dt / p.auto_memory_s
+            )
+            self.floor = min(self.floor, statistic)
+            self.threshold = min(max(p.auto_factor * self.floor, p.threshold), p.auto_max)
+        stance = statistic < self.threshold
+        if self.phase == 0:
+            self.phase = 1
+            self.align_t0 = t
+        if self.phase == 1:
+            if stance or self.align_n == 0:
+                self.align_acc += acc
+                self.align_n += 1
+            f = self.align_acc / self.align_n
+            roll = math.atan2(f[1], f[2])
+            pitch = math.atan2(-f[0], math.hypot(f[1], f[2]))
+            self.q = _euler_quat(roll, pitch, 0.0)
+            if (not stance) or t - self.align_t0 >= p.align_max_s:
+                self.P = np.diag(
+                    [p.init_pos_std_m**2] * 3
+                    + [p.init_vel_std_m_s**2] * 3
+                    + [p.init_tilt_std_rad**2] * 2
+                    + [1e-12]
+                    + [p.init_acc_bias_std**2] * 3
+                    + [p.init_gyro_bias_std**2] * 3
+                )
+                self.phase = 2
+            return t, self.pos.copy(), self.vel.copy(), self.q.copy(), True
+        f_b = acc - self.ba
+        w_b = gyr - self.bg
+        if dt > 0:
+            half = _quat_exp(0.5 * w_b * dt)
+            q_mid = _normalize(_quat_mul(self.q, half))
+            R = _quat_matrix(q_mid)
+            self.q = _normalize(_quat_mul(q_mid, half))
+            f_n = R @ f_b
+            a_n = f_n - np.array([0.0, 0.0, self.g])
+            self.pos = self.pos + self.vel * dt + 0.5 * a_n * dt * dt
+            self.vel = self.vel + a_n * dt
+            F = np.eye(15)
+            F[0:3, 3:6] = np.eye(3) * dt
+            F[3:6, 6:9] = -_skew(f_n) * dt
+            F[3:6, 9:12] = -R * dt
+            F[6:9, 12:15] = -R * dt
+            Q = np.diag(
+                [0.0] * 3
+                + [p.acc_noise**2 * dt] * 3
+                + [p.gyro_noise**2 * dt] * 3
+                + [p.acc_bias_rw**2 * dt] * 3
+                + [p.gyro_bias_rw**2 * dt] * 3
+            )
+            self.P = F @ self.P @ F.T + Q
+        if stance:
+            H = np.zeros((3, 15))
+            H[:, 3:6] = np.eye(3)
+            self._update(H, -self.vel, p.zupt_std_m_s**2)
+            if p.zaru:
+                H = np.zeros((3, 15))
+                H[:, 12:15] = np.eye(3)
+                self._update(H, gyr - self.bg, p.zaru_std_rad_s**2)
+        return t, self.pos.copy(), self.vel.copy(), self.q.copy(), stance
+
+    def _update(self, H: np.ndarray, residual: np.ndarray, variance: float) -> None:
+        S = H @ self.P @ H.T + variance * np.eye(H.shape[0])
+        K = self.P @ H.T @ np.linalg.inv(S)
+        dx = K @ residual
+        self.P = self.P - K @ H @ self.P
+        self.P = 0.5 * (self.P + self.P.T)
+        self.pos = self.pos + dx[0:3]
+        self.vel = self.vel + dx[3:6]
+        self.q = _normalize(_quat_mul(_quat_exp(dx[6:9]), self.q))
+        self.ba = self.ba + dx[9:12]
+        self.bg = self.bg + dx[12:15]
+
+
+def navigate_reference(t, acc, gyr, params: NavParams | None = None) -> np.ndarray:
+    """Rows (t, x, y, z, vx, vy, vz, qw, qx, qy, qz, stance) for clean input."""
+    rate = 1.0 / float(np.median(np.diff(t[:9])))
+    nav = ReferenceNavigator(params, rate)
+    rows = []
+    for k in range(len(t)):
+        r = nav.step(float(t[k]), acc[k], gyr[k])
+        if r is not None:
+            rows.append(r)
+    rows.extend(nav.finish())
+    return np.array([[r[0], *r[1], *r[2], *r[3], float(r[4])] for r in rows])
