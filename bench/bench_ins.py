@@ -80,8 +80,10 @@ def main() -> None:
     )
     print(f"{'streaming p99 step (µs)':34s}{np.percentile(step_times, 99) * 1e6:14.2f}")
     print(f"batch real-time factor at 400 Hz: {batch_rate / 400:.0f}x")
-    print(f"targets: batch >= 200000 samples/s: {'met' if batch_rate >= 2e5 else 'NOT met'}; "
-          f"streaming median < 20 µs: {'met' if stream_median < 20e-6 else 'NOT met'}")
+    print(
+        f"targets: batch >= 200000 samples/s: {'met' if batch_rate >= 2e5 else 'NOT met'}; "
+        f"streaming median < 20 µs: {'met' if stream_median < 20e-6 else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

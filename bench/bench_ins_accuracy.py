@@ -54,8 +54,8 @@ def main() -> int:
     configs = {"defaults": NavParams(), "fixed threshold": NavParams(auto_threshold=False)}
     for label, params in configs.items():
         print(f"\n== {label}")
-        print(f"| walk | distance walked (m) | steps | end from start (m) | % of distance "
-              f"| end error (m) | RMSE aligned (m) | mean error (m) | limit |")  # fmt: skip
+        print("| walk | distance walked (m) | steps | end from start (m) | % of distance "
+              "| end error (m) | RMSE aligned (m) | mean error (m) | limit |")  # fmt: skip
         print("|---|---|---|---|---|---|---|---|---|")
         rows = [evaluate(n, params) for n in names]
         for r in rows:

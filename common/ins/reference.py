@@ -135,8 +135,8 @@ class ReferenceNavigator:
         dt = min(t - self.prev_t, p.max_dt_s) if self.phase > 0 else 0.0
         self.prev_t = t
         if p.auto_threshold:
-            self.floor = statistic if self.floor <= 0 else self.floor * math.exp(
-                dt / p.auto_memory_s
+            self.floor = (
+                statistic if self.floor <= 0 else self.floor * math.exp(dt / p.auto_memory_s)
             )
             self.floor = min(self.floor, statistic)
             self.threshold = min(max(p.auto_factor * self.floor, p.threshold), p.auto_max)
