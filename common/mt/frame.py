@@ -53,11 +53,29 @@ def encode_frame(mid: int, payload: bytes = b"", bus_id: int = BUS_MASTER) -> by
     return bytes((PREAMBLE,)) + body + bytes((checksum(body),))
 
 
+_VALID, _INCOMPLETE, _BAD_LENGTH, _BAD_CHECKSUM, _BAD_STRUCTURE, _NOT_A_FRAME, _SHARED = range(7)
+MTDATA2_MID = 0x36
+
+
+def items_cover_payload(
+    payload: bytes | bytearray, start: int = 0, stop: int | None = None
+) -> bool:
+    """True when MTData2 items (identifier, size, data) tile ``payload[start:stop]`` exactly."""
+    stop = len(payload) if stop is None else stop
+    pos = start
+    while pos + 3 <= stop:
+        pos += 3 + payload[pos + 2]
+    return pos == stop
+
+
 class FrameParser:
     """Incremental parser: feed bytes in chunks of any size, get the complete valid frames.
 
-    After garbage or a bad checksum it resyncs on the next preamble, so a damaged frame costs
-    only itself. Bad frames and skipped garbage are counted and kept as :class:`BadFrame` records
+    A frame is accepted when its checksum holds, an MTData2 payload is tiled exactly by its
+    items, and no other valid frame starts inside it (a frame that swallowed the preamble of
+    the next one, after a lost byte or a damaged length, is rejected that way). After garbage
+    or a rejected frame it resyncs on the next preamble, so damage costs only the damaged
+    frames. Bad frames and skipped garbage are counted and kept as :class:`BadFrame` records
     (take them with :meth:`take_errors`). No input makes it raise.
     """
 
@@ -92,15 +110,58 @@ class FrameParser:
             if self._clean_since_good:
                 self._bad(self._base + start, "garbage", stop - start)
 
+    def _probe(self, buf: bytearray, start: int, n: int) -> tuple[int, int, int]:
+        """(status, header length, end) of a frame candidate at ``start`` (a preamble)."""
+        if n - start < 2:
+            return _INCOMPLETE, 0, 0
+        if buf[start + 1] != BUS_MASTER:
+            return _NOT_A_FRAME, 0, 0
+        if n - start < 4:
+            return _INCOMPLETE, 0, 0
+        length = buf[start + 3]
+        header = 4
+        if length == EXTENDED_LENGTH:
+            if n - start < 6:
+                return _INCOMPLETE, 0, 0
+            length = (buf[start + 4] << 8) | buf[start + 5]
+            header = 6
+            if length > self._max_payload:
+                return _BAD_LENGTH, header, start + header
+        end = start + header + length + 1
+        if end > n:
+            return _INCOMPLETE, header, end
+        if sum(buf[start + 1 : end]) & 0xFF:
+            return _BAD_CHECKSUM, header, end
+        if buf[start + 2] == MTDATA2_MID and not items_cover_payload(buf, start + header, end - 1):
+            return _BAD_STRUCTURE, header, end
+        return _VALID, header, end
+
+    def _nested(self, buf: bytearray, start: int, end: int, n: int, final: bool) -> int:
+        """_VALID if a valid frame starts inside (start, end - 1), _SHARED if one starts at the
+        checksum byte (a 0xFA checksum standing in for the next frame's lost preamble: both are
+        kept), _INCOMPLETE if undecided yet."""
+        q = buf.find(PREAMBLE, start + 1, end)
+        while q >= 0:
+            status = self._probe(buf, q, n)[0]
+            if status == _VALID:
+                return _SHARED if q == end - 1 else _VALID
+            if status == _INCOMPLETE and not final:
+                return _INCOMPLETE
+            q = buf.find(PREAMBLE, q + 1, end)
+        return _NOT_A_FRAME
+
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
         """Add bytes; return the frames completed by them, in order."""
+        self._buf += data
+        return self._parse(final=False)
+
+    def _parse(self, final: bool) -> list[Frame]:
         buf = self._buf
-        buf += data
         frames: list[Frame] = []
         n = len(buf)
         pos = 0
         base = self._base
-        max_payload = self._max_payload
+        reasons = {_BAD_LENGTH: "length", _BAD_CHECKSUM: "checksum", _BAD_STRUCTURE: "structure"}
         while True:
             start = buf.find(PREAMBLE, pos)
             if start < 0:
@@ -110,35 +171,29 @@ class FrameParser:
             if start > pos:
                 self._skip(pos, start)
                 pos = start
-            if n - start < 4:
+            status, header, end = self._probe(buf, start, n)
+            if status == _INCOMPLETE:
                 break
-            if buf[start + 1] != BUS_MASTER:
+            if status == _NOT_A_FRAME:
                 self._skip(start, start + 1)
                 pos = start + 1
                 continue
-            length = buf[start + 3]
-            header = 4
-            if length == EXTENDED_LENGTH:
-                if n - start < 6:
-                    break
-                length = (buf[start + 4] << 8) | buf[start + 5]
-                header = 6
-                if length > max_payload:
-                    self._bad(base + start, "length", header)
-                    self.skipped_bytes += 1
-                    pos = start + 1
-                    continue
-            end = start + header + length + 1
-            if end > n:
+            if status != _VALID:
+                self._bad(base + start, reasons[status], end - start)
+                self.skipped_bytes += 1
+                pos = start + 1
+                continue
+            nested = self._nested(buf, start, end, n, final)
+            if nested == _INCOMPLETE:
                 break
-            if sum(buf[start + 1 : end]) & 0xFF:
-                self._bad(base + start, "checksum", end - start)
+            if nested == _VALID:
+                self._bad(base + start, "overlap", end - start)
                 self.skipped_bytes += 1
                 pos = start + 1
                 continue
             frames.append(Frame(buf[start + 2], bytes(buf[start + header : end - 1]), base + start))
             self._clean_since_good = True
-            pos = end
+            pos = end - 1 if nested == _SHARED else end
         if pos:
             del buf[:pos]
             self._base = base + pos
@@ -146,8 +201,9 @@ class FrameParser:
         return frames
 
     def finish(self) -> list[Frame]:
-        """End of stream: an incomplete frame left over is reported, and the rest rescanned."""
-        frames: list[Frame] = []
+        """End of stream: frames waiting on look-ahead are decided, an incomplete frame left
+        over is reported as truncated, and the bytes after its preamble rescanned."""
+        frames = self._parse(final=True)
         while self._buf:
             rest = bytes(self._buf)
             offset = self._base
@@ -155,5 +211,6 @@ class FrameParser:
             self._bad(offset, "truncated", len(rest))
             self.skipped_bytes += 1
             self._base = offset + 1
-            frames += self.feed(rest[1:])
+            self._buf += rest[1:]
+            frames += self._parse(final=True)
         return frames
