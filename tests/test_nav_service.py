@@ -1,0 +1,93 @@
+"""`magstep navigate serve` as a process on loopback zenoh: imu blocks in, poses out."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import free_port, start_magstep, wait_until
+from test_ins import walk_like
+
+from common import bus, messages
+from common.ins.filter import navigate
+
+pytestmark = pytest.mark.e2e
+
+
+def imu_block(t, acc, gyr, start, device="foot1"):
+    n = len(t)
+    return messages.ImuBlock(
+        device=device,
+        t_device=np.asarray(t, float),
+        counter=np.arange(start, start + n),
+        t_host=np.full(n, time.time()),
+        acc=np.asarray(acc, float),
+        gyr=np.asarray(gyr, float),
+    )
+
+
+def test_service_navigates_published_walk(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    nav = start_magstep("navigate", "serve", "--connect", endpoint, log_path=tmp_path / "nav.log")
+    t, acc, gyr = walk_like(n_steps=5)
+    poses: list[messages.PoseBlock] = []
+    lock = threading.Lock()
+
+    def on_pose(sample):
+        with lock:
+            poses.append(messages.decode(bus.sample_bytes(sample), "pose"))
+
+    try:
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+            session.declare_subscriber("magstep/dev/*/pose", on_pose)
+            pub = bus.declare_publisher(session, "magstep/dev/foot1/imu")
+            assert wait_until(lambda: pub.matching_status.matching, 30), (
+                tmp_path / "nav.log"
+            ).read_text()
+            pub.put(b"not msgpack")
+            for i in range(0, len(t), 10):
+                pub.put(messages.encode(imu_block(t[i : i + 10], acc[i : i + 10],
+                                                  gyr[i : i + 10], i)))  # fmt: skip
+            # a long silence of the device clock: the filter restarts at a new origin
+            later = t[-1] + 10.0 + t[:400]
+            pub.put(messages.encode(imu_block(later, acc[:400], gyr[:400], len(t))))
+
+            def done():
+                with lock:
+                    return any(p.t_device[-1] >= later[-40] for p in poses)
+
+            assert wait_until(done, 30), (tmp_path / "nav.log").read_text()
+        assert nav.poll() is None, "navigation died"
+    finally:
+        for proc in (nav, router):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(10)
+    with lock:
+        all_poses = messages.concatenate(poses)
+    before = all_poses.t_device <= t[-1]
+    expected = navigate(t, acc, gyr)
+    offline_at = {round(float(x), 9): i for i, x in enumerate(expected.t)}
+    times = all_poses.t_device[before]
+    idx = [offline_at[round(float(x), 9)] for x in times]
+    assert np.allclose(all_poses.position[before], expected.position[idx], atol=1e-9)
+    onsets = np.flatnonzero(expected.stance[1:] & ~expected.stance[:-1]) + 1
+    onset_times = set(np.round(expected.t[onsets], 9))
+    assert onset_times <= set(np.round(times, 9))
+    not_onset = np.array([round(float(x), 9) not in onset_times for x in times[1:]])
+    assert np.all(np.diff(times)[not_onset] >= 0.01 - 1e-9)
+    rate = np.sum(before) / (times[-1] - times[0])
+    assert rate <= 100.0 + 10.0
+    assert not any(p.mag_aided for p in poses)
+    assert not all_poses.heading_update.any()
+    after = all_poses.t_device > t[-1]
+    assert np.linalg.norm(all_poses.position[after][0]) < 1e-6  # restarted at the origin
+    log = (tmp_path / "nav.log").read_text()
+    assert "filter_restart" in log
+    assert "rejected" in log
