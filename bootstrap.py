@@ -34,10 +34,16 @@ def ensure_environment() -> None:
     """Create .venv and install the project with its development extras, when out of date."""
     if sys.version_info < (3, 11):  # noqa: UP036 - this script may be started by an older one
         sys.exit(f"magstep needs Python 3.11 or newer, this is {sys.version.split()[0]}")
-    if not PYTHON.exists():
+    has_pip = (
+        PYTHON.exists()
+        and subprocess.run([str(PYTHON), "-m", "pip", "--version"], capture_output=True).returncode
+        == 0
+    )
+    if not has_pip:
         print(f"creating virtual environment in {VENV}", flush=True)
+        STAMP.unlink(missing_ok=True)
         try:
-            venv.EnvBuilder(with_pip=True).create(VENV)
+            venv.EnvBuilder(with_pip=True, clear=PYTHON.exists()).create(VENV)
         except Exception as exc:  # Debian without python3-venv has no ensurepip
             sys.exit(f"cannot create a virtual environment ({exc}); install python3-venv")
     digest = _pyproject_digest()
