@@ -125,8 +125,10 @@ class MTDriver:
         self.write(encode_frame(request_mid, payload))
         deadline = time.monotonic() + (timeout_s or self.reply_timeout_s)
         while time.monotonic() < deadline:
-            for frame in self.read_frames():
+            frames = self.read_frames()
+            for index, frame in enumerate(frames):
                 if frame.mid == reply_mid:
+                    self._pending = frames[index + 1 :] + self._pending
                     return frame
                 if frame.mid == ERROR:
                     raise tables.decode_error(frame.payload)

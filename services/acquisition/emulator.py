@@ -235,6 +235,7 @@ class EmulatedMTi:
         self.state = "config"
         self.packets = 0
         self.commands_received = 0
+        self._reset_requested = False
         self._power_up(time.monotonic() if now is None else now)
 
     # state ------------------------------------------------------------------------------
@@ -296,11 +297,8 @@ class EmulatedMTi:
             self._enter_config()
             return self._reply("GoToConfigAck")
         if name == "Reset":
-            out = self._reply("ResetAck")
-            if self._pending_baud is not None:
-                self.baud, self._pending_baud = self._pending_baud, None
-            self._power_up(now)
-            return out + self.take_outbox()
+            self._reset_requested = True
+            return self._reply("ResetAck")
         if name == "ReqDID":
             return self._reply("DeviceID", commands.encode_device_id(self.identity.device_id))
         if name == "InitMT":
@@ -355,6 +353,11 @@ class EmulatedMTi:
     # device -> host ---------------------------------------------------------------------------
     def tick(self, now: float, max_frames: int = 100) -> list[bytes]:
         """Frames due by ``now``: the outbox, then MTData2 packets in measurement."""
+        if self._reset_requested:
+            self._reset_requested = False
+            if self._pending_baud is not None:
+                self.baud, self._pending_baud = self._pending_baud, None
+            self._power_up(now)
         out = self.take_outbox()
         if self.state == "wakeup" and now >= self._wakeup_deadline:
             self._enter_measurement(now)
@@ -372,6 +375,8 @@ class EmulatedMTi:
 
     def next_due(self) -> float | None:
         """Monotonic time of the next packet, None when not measuring."""
+        if self._reset_requested:
+            return 0.0
         if self.state == "wakeup":
             return self._wakeup_deadline
         if self.state != "measurement" or self._measure_start is None:
