@@ -261,6 +261,11 @@ class CalibrationStore:
         with self._lock:
             return [r[0] for r in self._db.execute("SELECT DISTINCT device FROM fits ORDER BY 1")]
 
+    def data_version(self) -> int:
+        """SQLite's data_version: changes whenever another connection commits to the file."""
+        with self._lock:
+            return int(self._db.execute("PRAGMA data_version").fetchone()[0])
+
     def integrity(self) -> str:
         """SQLite's full integrity check ("ok" when sound)."""
         with self._lock:

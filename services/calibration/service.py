@@ -1,0 +1,330 @@
+"""The calibration service: sessions, fits, the versioned store, and mag/raw → mag/corrected.
+
+- Subscribes to `{ns}/dev/*/mag/raw` (and `imu` for the accelerometer) of every device.
+- Applies each device's active fit to every raw sample and publishes `mag/corrected` with the
+  fit's version; a newly activated fit (by a session, an import, or another process writing the
+  store) applies from the next block on.
+- Answers `{ns}/dev/{dev}/calibration`: the active fit; `?version=N` that fit; `?history` every
+  fit, one reply each, newest first (messages.CalibrationRecord).
+- Answers `{ns}/dev/{dev}/calibration/session?action=start|status|stop|cancel|import` (JSON):
+  start begins collecting with live coverage; stop fits, gates, stores and activates; a refused
+  fit leaves the active one as it was and says why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import bus, keys, messages
+from common.calibration import CalibrationRefused, calibrate
+from common.calibration.field import GeomagneticField, given_field, igrf_field
+from common.calibration.quality import coverage
+from services.calibration.store import CalibrationStore, StoredFit
+from services.runtime import Service
+
+MAX_SESSION_SAMPLES = 200_000
+QUERY_ACTIONS = ("start", "status", "stop", "cancel", "import")
+
+
+@dataclass
+class Session:
+    """Samples collected for one device since `start`."""
+
+    started: float
+    method: str
+    field: GeomagneticField | None
+    mag: list[np.ndarray] = field(default_factory=list)
+    mag_counter: list[np.ndarray] = field(default_factory=list)
+    acc: dict[int, np.ndarray] = field(default_factory=dict)
+    count: int = 0
+
+    def add_mag(self, block: messages.MagBlock) -> None:
+        room = MAX_SESSION_SAMPLES - self.count
+        if room <= 0:
+            return
+        self.mag.append(np.asarray(block.magnetic_field[:room], dtype=float))
+        self.mag_counter.append(np.asarray(block.counter[:room], dtype=np.int64))
+        self.count += min(room, len(block))
+
+    def add_imu(self, block: messages.ImuBlock) -> None:
+        if len(self.acc) >= MAX_SESSION_SAMPLES:
+            return
+        for counter, acc in zip(block.counter, block.acc, strict=True):
+            self.acc[int(counter)] = acc
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Magnetometer (n, 3) and, when every sample has one, the matching accelerometer."""
+        if not self.mag:
+            return np.zeros((0, 3)), None
+        mag = np.concatenate(self.mag)
+        counters = np.concatenate(self.mag_counter)
+        rows = [self.acc.get(int(c)) for c in counters]
+        if rows and all(r is not None for r in rows):
+            return mag, np.asarray(rows, dtype=float)
+        return mag, None
+
+
+def session_coverage(mag: np.ndarray, active: StoredFit | None) -> float:
+    """Live coverage: directions through the active fit, else about the bounding-box centre."""
+    if len(mag) == 0:
+        return 0.0
+    if active is not None:
+        directions = active.calibration.apply(mag)
+    else:
+        low, high = mag.min(axis=0), mag.max(axis=0)
+        half = np.where(high > low, (high - low) / 2, 1.0)
+        directions = (mag - (high + low) / 2) / half
+    return coverage(directions)
+
+
+def field_from_params(params: dict[str, str], default: GeomagneticField | None):
+    """field_ut=B, or lat=..;lon=..[;alt_m=..][;date=YYYY-MM-DD]; else the service default."""
+    import datetime as dt
+
+    if "field_ut" in params:
+        return given_field(float(params["field_ut"]))
+    if "lat" in params or "lon" in params:
+        date = dt.date.fromisoformat(params["date"]) if "date" in params else dt.date.today()
+        return igrf_field(
+            float(params["lat"]), float(params["lon"]), float(params.get("alt_m", 0.0)), date
+        )
+    return default
+
+
+class CalibrationService:
+    """One running calibration service over a store file."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.service = Service("calibration", args)
+        self.ns = self.service.namespace
+        self.store = CalibrationStore(args.store)
+        self.default_field: GeomagneticField | None = None
+        if getattr(args, "field_ut", None) is not None:
+            self.default_field = given_field(args.field_ut)
+        elif getattr(args, "lat", None) is not None and getattr(args, "lon", None) is not None:
+            import datetime as dt
+
+            self.default_field = igrf_field(
+                args.lat, args.lon, args.alt_m, args.date or dt.date.today()
+            )
+        self.lock = threading.Lock()
+        self.sessions: dict[str, Session] = {}
+        self.active: dict[str, StoredFit | None] = {}
+        self.publishers: dict[str, Any] = {}
+        self.last_result: dict[str, dict] = {}
+        self._data_version: int | None = None
+
+    # active fits ------------------------------------------------------------------------------
+    def _refresh_if_store_changed(self) -> None:
+        version = self.store.data_version()
+        if version != self._data_version:
+            self._data_version = version
+            with self.lock:
+                self.active.clear()
+
+    def active_fit(self, device: str) -> StoredFit | None:
+        self._refresh_if_store_changed()
+        with self.lock:
+            if device not in self.active:
+                self.active[device] = self.store.active(device)
+            return self.active[device]
+
+    def _set_active(self, fit: StoredFit) -> None:
+        with self.lock:
+            self.active[fit.device] = fit
+
+    # data path --------------------------------------------------------------------------------
+    def on_mag(self, key: str, block: messages.MagBlock) -> None:
+        parsed = keys.parse_device_key(self.ns, key)
+        if parsed is None:
+            raise ValueError(f"unexpected key {key}")
+        device = parsed[0]
+        with self.lock:
+            session = self.sessions.get(device)
+            if session is not None:
+                session.add_mag(block)
+        fit = self.active_fit(device)
+        if fit is None:
+            self.service.count("raw_without_fit", len(block))
+            return
+        corrected = fit.calibration.apply(block.magnetic_field)
+        out = messages.MagBlock(
+            device=block.device,
+            t_device=block.t_device,
+            counter=block.counter,
+            t_host=block.t_host,
+            magnetic_field=corrected,
+            unit=fit.calibration.field.unit,
+            calibration_version=fit.version,
+        )
+        publisher = self.publishers.get(device)
+        if publisher is None:
+            publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
+            self.publishers[device] = publisher
+        publisher.put(out)
+        self.service.count("corrected_samples", len(block))
+
+    def on_imu(self, key: str, block: messages.ImuBlock) -> None:
+        parsed = keys.parse_device_key(self.ns, key)
+        if parsed is None:
+            return
+        with self.lock:
+            session = self.sessions.get(parsed[0])
+            if session is not None:
+                session.add_imu(block)
+
+    # queries ----------------------------------------------------------------------------------
+    def _device_of(self, query: zenoh.Query, suffix: str) -> str:
+        key = str(query.key_expr)
+        prefix = f"{self.ns}/dev/"
+        if not key.startswith(prefix) or not key.endswith(suffix):
+            raise ValueError(f"unexpected key {key}")
+        return keys.validate_name(key[len(prefix) : -len(suffix)], "device name")
+
+    def on_calibration_query(self, query: zenoh.Query) -> None:
+        device = self._device_of(query, "/calibration")
+        params = bus.query_params(query)
+        key = keys.calibration(self.ns, device)
+        if "history" in params:
+            fits = self.store.history(device)
+        elif "version" in params:
+            try:
+                version = int(params["version"])
+            except ValueError:
+                raise ValueError(f"version must be an integer, got {params['version']!r}") from None
+            fit = self.store.get(device, version)
+            if fit is None:
+                raise ValueError(f"device {device} has no calibration version {version}")
+            fits = [fit]
+        else:
+            fit = self.active_fit(device)
+            if fit is None:
+                raise ValueError(f"device {device} has no active calibration")
+            fits = [fit]
+        for fit in fits:
+            query.reply(key, messages.encode(fit.to_record()))
+        self.service.count("calibration_queries")
+
+    def on_session_query(self, query: zenoh.Query) -> None:
+        device = self._device_of(query, "/calibration/session")
+        params = bus.query_params(query)
+        action = params.get("action", "status")
+        if action not in QUERY_ACTIONS:
+            raise ValueError(f"unknown action {action!r}; one of {', '.join(QUERY_ACTIONS)}")
+        handler = getattr(self, f"_session_{action}")
+        answer = handler(device, params, query)
+        query.reply(
+            keys.calibration_session(self.ns, device),
+            json.dumps(answer).encode(),
+            encoding="application/json",
+        )
+
+    def _status_of(self, device: str) -> dict:
+        with self.lock:
+            session = self.sessions.get(device)
+            mag = np.concatenate(session.mag) if session and session.mag else np.zeros((0, 3))
+            acc_count = len(session.acc) if session else 0
+        active = self.active_fit(device)
+        answer = {
+            "device": device,
+            "state": "collecting" if session else "idle",
+            "active_version": active.version if active else None,
+            "last_result": self.last_result.get(device),
+        }
+        if session:
+            answer.update(
+                samples=len(mag),
+                imu_samples=acc_count,
+                coverage=session_coverage(mag, active),
+                elapsed_s=time.time() - session.started,
+                method=session.method,
+            )
+        return answer
+
+    def _session_start(self, device: str, params: dict, _query) -> dict:
+        from common.calibration.calibrate import METHODS
+
+        method = params.get("method", "auto")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; one of {', '.join(METHODS)}")
+        field_spec = field_from_params(params, self.default_field)
+        with self.lock:
+            self.sessions[device] = Session(started=time.time(), method=method, field=field_spec)
+        self.service.log.info("session_started device=%s method=%s", device, method)
+        return self._status_of(device)
+
+    def _session_status(self, device: str, _params: dict, _query) -> dict:
+        return self._status_of(device)
+
+    def _session_cancel(self, device: str, _params: dict, _query) -> dict:
+        with self.lock:
+            self.sessions.pop(device, None)
+        return self._status_of(device)
+
+    def _session_stop(self, device: str, _params: dict, _query) -> dict:
+        with self.lock:
+            session = self.sessions.pop(device, None)
+        if session is None:
+            raise ValueError(f"device {device} has no calibration session; start one first")
+        mag, acc = session.samples()
+        try:
+            cal = calibrate(mag, acc, session.field, method=session.method)
+        except CalibrationRefused as exc:
+            self.service.count("fits_refused")
+            self.service.log.warning(
+                "fit_refused device=%s code=%d reason=%s", device, exc.code, exc
+            )
+            result = {"accepted": False, "samples": len(mag), **exc.as_dict()}
+            self.last_result[device] = result
+            return {**self._status_of(device), "result": result}
+        fit = self.store.add(device, cal, f"session {time.strftime('%Y-%m-%dT%H:%M:%S')}")
+        self._data_version = self.store.data_version()
+        self._set_active(fit)
+        self.service.count("fits_stored")
+        self.service.log.info(
+            "fit_stored device=%s version=%d method=%s spread_percent=%.3f",
+            device,
+            fit.version,
+            cal.method,
+            cal.quality["magnitude_spread_percent"],
+        )
+        result = {"accepted": True, "version": fit.version, "samples": len(mag), **fit.as_dict()}
+        self.last_result[device] = {"accepted": True, "version": fit.version}
+        return {**self._status_of(device), "result": result}
+
+    def _session_import(self, device: str, params: dict, query) -> dict:
+        payload = query.payload
+        if payload is None:
+            raise ValueError("import needs a JSON list of fits as the query payload")
+        fits = json.loads(payload.to_bytes())
+        stored = self.store.import_fits(fits, device=device, activate="activate" in params)
+        self._data_version = None
+        return {"imported": [f.version for f in stored], **self._status_of(device)}
+
+    # lifecycle --------------------------------------------------------------------------------
+    def details(self) -> dict:
+        with self.lock:
+            sessions = sorted(self.sessions)
+            active = {d: (f.version if f else None) for d, f in self.active.items()}
+        return {"store": str(self.store.path), "sessions": sessions, "active_versions": active}
+
+    def run(self) -> int:
+        service = self.service
+        service.add_details(self.details)
+        service.add_closer(self.store.close)
+        with service:
+            service.subscribe(keys.all_devices(self.ns, "mag/raw"), self.on_mag, kind="mag")
+            service.subscribe(keys.all_devices(self.ns, "imu"), self.on_imu, kind="imu")
+            service.queryable(f"{self.ns}/dev/*/calibration", self.on_calibration_query)
+            service.queryable(f"{self.ns}/dev/*/calibration/session", self.on_session_query)
+            service.log.info("serving store=%s", self.store.path)
+            service.wait()
+        return 0
