@@ -1,0 +1,77 @@
+"""`magstep report calib`: the three PNGs are written, valid, and show something."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+from conftest import PROJECT_ROOT, magstep_command
+
+from common.calibration import synthetic as syn
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        magstep_command(*args), cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=180
+    )
+
+
+def sample_file(tmp_path, rotations="full") -> str:
+    rng = np.random.default_rng(41)
+    b, f = syn.random_distortion(rng)
+    make = syn.full_rotations if rotations == "full" else syn.planar_rotations
+    data = syn.synthetic_set(make(rng, 2000), rng, b, f)
+    path = tmp_path / f"{rotations}.csv"
+    rows = "\n".join(",".join(f"{v:.5f}" for v in row) for row in data.mag)
+    path.write_text("mx,my,mz\n" + rows + "\n")
+    return str(path)
+
+
+def check_png(path) -> None:
+    import matplotlib.image as mpimg
+
+    assert path.read_bytes()[:8] == PNG_SIGNATURE
+    image = mpimg.imread(path)
+    assert image.shape[0] >= 300 and image.shape[1] >= 300
+    gray = image[..., :3].mean(axis=2)
+    assert gray.std() > 0.02  # not a blank canvas
+    assert (gray < 0.5).mean() > 0.002  # some dark ink: points, lines, text
+
+
+def test_report_writes_three_valid_pngs(tmp_path):
+    out = tmp_path / "report"
+    result = run("report", "calib", sample_file(tmp_path), "--out", str(out), "--field-ut", "50")
+    assert result.returncode == 0, result.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["calib_ellipsoid.png", "calib_magnitude.png", "calib_sphere.png"]
+    for path in out.iterdir():
+        check_png(path)
+    assert sorted(result.stdout.split()) == sorted(str(p) for p in out.iterdir())
+
+
+def test_report_with_a_given_fit(tmp_path):
+    samples = sample_file(tmp_path)
+    fit = run("calib", "fit", samples, "--field-ut", "50", "--json")
+    assert fit.returncode == 0, fit.stderr
+    fit_path = tmp_path / "fit.json"
+    fit_path.write_text(fit.stdout)
+    out = tmp_path / "given"
+    result = run("report", "calib", samples, "--fit", str(fit_path), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    for path in out.iterdir():
+        check_png(path)
+    assert json.loads(fit.stdout)["unit"] == "uT"
+
+
+def test_report_of_a_refused_set_and_a_bad_fit_file(tmp_path):
+    out = tmp_path / "none"
+    refused = run("report", "calib", sample_file(tmp_path, "planar"), "--out", str(out))
+    assert refused.returncode == 12 and "one axis" in refused.stderr
+    assert not out.exists()
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"hard_iron": "x"}')
+    broken = run("report", "calib", sample_file(tmp_path), "--fit", str(bad), "--out", str(out))
+    assert broken.returncode == 2 and "not a calibration" in broken.stderr
