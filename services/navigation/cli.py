@@ -127,9 +127,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     rep.add_argument("file", metavar="FILE", help="foot CSV (with mx,my,mz for the mag tracks)")
     rep.add_argument("--out", metavar="PNG", help="output path (default FILE stem + .nav.png)")
     rep.add_argument("--truth", metavar="CSV", help="truth t,x,y (default NAME.truth.csv)")
-    rep.add_argument(
-        "--raw-mag", metavar="CSV", help="uncalibrated mx,my,mz (t,mx,my,mz) for the same samples"
-    )
+    rep.add_argument("--calibration", metavar="JSON", help="a fit from `magstep calib fit --json`")
     rep.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
     rep.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
     add_filter_arguments(rep)

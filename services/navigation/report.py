@@ -1,0 +1,134 @@
+"""`magstep report nav FILE`: the trajectory figure (after Cui et al., figure 9).
+
+Tracks of the same walk: INS/ZUPT alone; with heading updates from the uncalibrated magnetometer
+(FILE's mx,my,mz as recorded, no gate, as the paper does); with the calibrated magnetometer
+(a calibration JSON from `magstep calib fit --json`, or a fit on FILE's own readings; gated);
+and the truth when known (NAME.truth.csv, rigidly aligned onto the ZUPT-only track, or the start
+point of a closed loop). Prints one line per track with its end point and error figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+from common.ins.evaluation import rigid_align_2d, track_errors
+from common.ins.filter import navigate
+from services.navigation.files import InputError, read_foot_csv, read_truth
+
+
+def _calibrated(args, recording) -> tuple[np.ndarray | None, dict, str]:
+    """Corrected readings, the expected field for the gate, and a label (or None and why)."""
+    from common.calibration import Calibration, CalibrationRefused, calibrate
+
+    if args.calibration:
+        try:
+            cal = Calibration.from_dict(json.loads(pathlib.Path(args.calibration).read_text()))
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{args.calibration}: not a usable calibration ({exc})") from exc
+        source = pathlib.Path(args.calibration).name
+    else:
+        try:
+            cal = calibrate(recording.mag, recording.acc)
+        except CalibrationRefused as exc:
+            return None, {}, f"no calibration: fit on the walk refused ({exc})"
+        source = "fit on this walk"
+    field = {"field_ut": float(cal.field.magnitude)}
+    if cal.field.inclination_deg is not None:
+        field["inclination_deg"] = float(cal.field.inclination_deg)
+        field["declination_deg"] = float(cal.field.declination_deg or 0.0)
+    else:
+        field = {}
+    return cal.apply(recording.mag), field, f"calibrated magnetometer ({source})"
+
+
+def write_report(args: argparse.Namespace) -> int:
+    """Entry point; returns the exit status."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from services.navigation.cli import params_from_args
+
+    try:
+        recording = read_foot_csv(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
+        base = params_from_args(args, mag=False)
+        tracks: list[tuple[str, object]] = [
+            ("INS/ZUPT", navigate(recording.t, recording.acc, recording.gyr, None, base))
+        ]
+        notes = []
+        if recording.mag is not None:
+            raw = base.with_(mag=True, mag_gate=False, field_ut=None)
+            tracks.append(
+                ("uncalibrated magnetometer",
+                 navigate(recording.t, recording.acc, recording.gyr, recording.mag, raw))
+            )  # fmt: skip
+            corrected, field, label = _calibrated(args, recording)
+            if corrected is None:
+                notes.append(label)
+            else:
+                cal_params = base.with_(mag=True, **field)
+                tracks.append(
+                    (label, navigate(recording.t, recording.acc, recording.gyr, corrected,
+                                     cal_params))
+                )  # fmt: skip
+        else:
+            notes.append("no magnetometer columns: INS/ZUPT only")
+    except InputError as exc:
+        print(f"magstep report nav: {exc}", file=sys.stderr)
+        return 2
+
+    source = pathlib.Path(args.file)
+    truth_path = pathlib.Path(args.truth) if args.truth else source.with_suffix(".truth.csv")
+    meta_path = source.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    truth = read_truth(truth_path)
+    z_down = "z down" in str(meta.get("axes", ""))
+
+    fig, ax = plt.subplots(figsize=(8, 7))
+    reference = tracks[0][1]
+    if truth is not None:
+        xy = truth[:, 1:3] * (np.array([1.0, -1.0]) if z_down else 1.0)
+        inside = (truth[:, 0] >= reference.t[0]) & (truth[:, 0] <= reference.t[-1])
+        est = np.column_stack(
+            [np.interp(truth[inside, 0], reference.t, reference.position[:, i]) for i in (0, 1)]
+        )
+        R, _, b = rigid_align_2d(xy[inside], est)
+        aligned = xy @ R.T + b
+        ax.plot(aligned[:, 0], aligned[:, 1], "k-", lw=2.5, alpha=0.5, label="truth")
+    elif meta.get("truth") == "closed_loop":
+        ax.plot([0], [0], "k*", ms=14, label="truth: ends at the start")
+    for label, track in tracks:
+        line = (
+            f"{label:48s} distance {track.path_length_m:7.2f} m  end ({track.position[-1, 0]:.2f}, "
+        )
+        line += f"{track.position[-1, 1]:.2f}) m  mag used {track.counters['mag_used']}"
+        if truth is not None:
+            err = track_errors(track.t, track.position[:, :2], truth[:, 0], truth[:, 1:3], z_down)
+            line += f"  end error {err['end_error_m']:.3f} m  RMSE {err['rmse_m']:.3f} m"
+        print(line)
+        ax.plot(track.position[:, 0], track.position[:, 1], lw=1.2, label=label)
+    ax.plot([0], [0], "ko", ms=5)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(source.name + ("\n" + "; ".join(notes) if notes else ""), fontsize=9)
+    out = pathlib.Path(args.out) if args.out else source.with_suffix(".nav.png")
+    try:
+        fig.savefig(out, dpi=120, bbox_inches="tight")
+    except OSError as exc:
+        print(f"magstep report nav: cannot write {out}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        plt.close(fig)
+    for note in notes:
+        print(note)
+    print(f"wrote {out}")
+    return 0

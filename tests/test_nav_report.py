@@ -1,0 +1,82 @@
+"""`magstep report nav`: the trajectory PNG with ZUPT-only, raw-mag, calibrated-mag tracks."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import subprocess
+
+import numpy as np
+from conftest import PROJECT_ROOT, magstep_command, shared_data_path
+
+from common.calibration import calibrate, given_field
+from common.sim.scenarios import calibration_rotation, walk_rectangle
+from common.sim.sensors import ImuModel, MagnetometerModel, simulate
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def report(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        magstep_command("report", "nav", *args), cwd=PROJECT_ROOT, capture_output=True,
+        text=True, timeout=240,
+    )  # fmt: skip
+
+
+def end_errors(stdout: str) -> dict[str, float]:
+    found = re.findall(r"^(.+?)\s+distance .* end error ([0-9.]+) m", stdout, re.M)
+    return {label.strip(): float(value) for label, value in found}
+
+
+def test_report_with_distorted_magnetometer(tmp_path):
+    model = MagnetometerModel(
+        hard_iron=(25.0, -12.0, 8.0),
+        soft_iron=((1.1, 0.05, 0.0), (0.05, 0.92, 0.03), (0.0, 0.03, 1.02)),
+        field_ut=50.0, inclination_deg=60.0, noise_ut=0.3,
+    )  # fmt: skip
+    imu = dataclasses.replace(ImuModel.mti_g710(), gyro_bias_rad_s=(0, 0, math.radians(0.1)))
+    rotation = simulate(calibration_rotation(rate_hz=100.0), imu, model, seed=3)
+    fit = calibrate(rotation.mag, rotation.acc, field=given_field(50.0)).as_dict()
+    fit.update(inclination_deg=60.0, declination_deg=0.0)
+    (tmp_path / "cal.json").write_text(json.dumps(fit))
+    truth = walk_rectangle(20.0, 10.0, laps=1, rate_hz=100.0)
+    data = simulate(truth, imu, model, seed=4)
+    np.savetxt(tmp_path / "walk.csv", np.column_stack([data.t, data.acc, data.gyr, data.mag]),
+               delimiter=",", header="t,ax,ay,az,gx,gy,gz,mx,my,mz", comments="")  # fmt: skip
+    np.savetxt(tmp_path / "walk.truth.csv", np.column_stack([truth.t, truth.position[:, :2]]),
+               delimiter=",", header="t,x,y", comments="")  # fmt: skip
+    out = tmp_path / "fig.png"
+    result = report(str(tmp_path / "walk.csv"), "--calibration", str(tmp_path / "cal.json"),
+                    "--out", str(out))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert out.read_bytes()[:8] == PNG_MAGIC and out.stat().st_size > 20_000
+    errors = end_errors(result.stdout)
+    assert set(errors) == {"INS/ZUPT", "uncalibrated magnetometer",
+                           "calibrated magnetometer (cal.json)"}  # fmt: skip
+    assert errors["calibrated magnetometer (cal.json)"] < 0.3
+    assert errors["uncalibrated magnetometer"] > 5 * errors["calibrated magnetometer (cal.json)"]
+
+
+def test_report_on_real_walk_without_magnetometer(tmp_path):
+    source = shared_data_path("foot/pyshoe-vicon-2017-11-22-11-22-03.csv")
+    out = tmp_path / "vicon.png"
+    result = report(str(source), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert out.read_bytes()[:8] == PNG_MAGIC
+    assert "INS/ZUPT only" in result.stdout
+    assert end_errors(result.stdout)["INS/ZUPT"] < 0.15
+
+
+def test_report_bad_inputs(tmp_path):
+    missing = report(str(tmp_path / "none.csv"))
+    assert missing.returncode != 0 and "no such file" in missing.stderr
+    walk = tmp_path / "w.csv"
+    rows = np.column_stack([np.arange(100) / 100.0, np.tile([0, 0, 9.81, 0, 0, 0, 1, 0, 0],
+                                                            (100, 1))])  # fmt: skip
+    np.savetxt(walk, rows, delimiter=",", header="t,ax,ay,az,gx,gy,gz,mx,my,mz", comments="")
+    (tmp_path / "bad.json").write_text('{"hard_iron": [1, 2]}')
+    bad = report(str(walk), "--calibration", str(tmp_path / "bad.json"))
+    assert bad.returncode != 0 and "not a usable calibration" in bad.stderr
+    assert "Traceback" not in bad.stderr
