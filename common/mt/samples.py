@@ -3,18 +3,24 @@
 PacketCounter is 16 bits and SampleTimeFine 32 bits of 10 kHz ticks (MT Low Level Communication
 Protocol, "Timestamp"); both wrap around. The assembler unwraps them, uses SampleTimeFine to tell
 how many times the counter wrapped during a long gap, counts the samples a gap lost, drops
-duplicates, and re-anchors after a device reset (both clocks going backwards) so that the
-unwrapped counter and device time stay increasing.
+duplicates, and re-anchors after a device reset (device time going back by more than a second)
+so that the unwrapped counter keeps increasing. Packets stamped a little earlier than their
+predecessor (GNSS packets) keep their own, earlier, device time.
 """
 
 from __future__ import annotations
 
+import statistics
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 SAMPLE_TIME_FINE_HZ = 10_000.0
 COUNTER_MODULUS = 1 << 16
 FINE_MODULUS = 1 << 32
+RESET_BACKWARDS_TICKS = 10_000
+"""SampleTimeFine going back by more than this (1 s) is a device restart; less is a packet
+stamped earlier than the one before (GNSS data carry the time of their measurement)."""
 
 
 @dataclass(slots=True)
@@ -37,18 +43,16 @@ class Sample:
 class Unwrapper:
     """Unwraps a counter of ``modulus`` counts: every step is taken as the forward difference."""
 
-    __slots__ = ("modulus", "last_raw", "value")
+    __slots__ = ("modulus", "last_raw")
 
     def __init__(self, modulus: int) -> None:
         self.modulus = modulus
         self.last_raw: int | None = None
-        self.value = 0
 
     def step(self, raw: int) -> int:
         """Forward difference from the previous raw value modulo the modulus (0 for the first)."""
         if self.last_raw is None:
             self.last_raw = raw
-            self.value = raw
             return 0
         delta = (raw - self.last_raw) % self.modulus
         self.last_raw = raw
@@ -59,13 +63,13 @@ class SampleAssembler:
     """Turns decoded MTData2 item dicts into :class:`Sample` records with counters.
 
     ``lost_samples``: counter steps skipped by gaps; ``duplicates``: repeated counters (dropped);
-    ``resets``: device restarts detected (both clocks went backwards); ``samples``: assembled.
+    ``resets``: device restarts detected; ``samples``: assembled.
     """
 
     def __init__(self) -> None:
         self._counter = Unwrapper(COUNTER_MODULUS)
         self._fine = Unwrapper(FINE_MODULUS)
-        self._ticks_per_count: float | None = None
+        self._recent_periods: deque[int] = deque(maxlen=16)
         self.counter = -1
         self.fine = 0
         self.samples = 0
@@ -73,6 +77,12 @@ class SampleAssembler:
         self.duplicates = 0
         self.resets = 0
         self.without_counter = 0
+
+    def _period(self) -> float | None:
+        """Median SampleTimeFine ticks between consecutive packets, lately."""
+        if not self._recent_periods:
+            return None
+        return float(statistics.median(self._recent_periods))
 
     def add(self, items: dict[str, Any], t_host: float) -> Sample | None:
         """The sample of one MTData2 packet, or None when it is a duplicate."""
@@ -90,24 +100,25 @@ class SampleAssembler:
             self.fine = raw_fine if raw_fine is not None else 0
         else:
             if fine_step is not None and fine_step > FINE_MODULUS // 2:
-                self.resets += 1
-                fine_step = None
-                counter_step = 1
-                self._ticks_per_count = None
+                fine_step -= FINE_MODULUS
+                if fine_step < -RESET_BACKWARDS_TICKS:
+                    self.resets += 1
+                    fine_step = None
+                    counter_step = 1
             if counter_step == 0:
                 self.duplicates += 1
                 return None
+            period = self._period()
             if fine_step is not None:
                 if counter_step == 1 and fine_step > 0:
-                    self._ticks_per_count = float(fine_step)
-                elif self._ticks_per_count:
-                    expected = fine_step / self._ticks_per_count
-                    wraps = round((expected - counter_step) / COUNTER_MODULUS)
+                    self._recent_periods.append(fine_step)
+                elif period:
+                    wraps = round((fine_step / period - counter_step) / COUNTER_MODULUS)
                     if wraps > 0:
                         counter_step += wraps * COUNTER_MODULUS
                 self.fine += fine_step
-            elif self._ticks_per_count:
-                self.fine += round(counter_step * self._ticks_per_count)
+            else:
+                self.fine += max(1, round(counter_step * (period or 0)))
             self.lost_samples += counter_step - 1
             self.counter += counter_step
         self.samples += 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import pathlib
 import re
 import time
+import warnings
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -122,7 +123,9 @@ def read_foot_csv(path: str | pathlib.Path) -> np.ndarray:
         if header != CSV_HEADER:
             raise ReplayError(f"{path}: header must be {','.join(CSV_HEADER)}, got {header}")
         try:
-            data = np.loadtxt(csv, delimiter=",", ndmin=2)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                data = np.loadtxt(csv, delimiter=",", ndmin=2)
         except ValueError as exc:
             raise ReplayError(f"{path}: {exc}") from exc
     if data.size == 0:

@@ -95,14 +95,29 @@ class Acquisition:
         service.add_details(lambda: dict(self.info))
         self._assembler_counts = {"lost_samples": 0, "duplicates": 0, "resets": 0}
 
-    def _publish(self, samples: list[Sample]) -> None:
-        if not samples or self.name is None:
-            return
-        if not self._publishers:
+    def _ensure_publishers(self) -> None:
+        if not self._publishers and self.name is not None:
             ns = self.service.namespace
             self._publishers["imu"] = self.service.publisher(keys.imu(ns, self.name))
             self._publishers["mag"] = self.service.publisher(keys.mag_raw(ns, self.name))
             self.info["device"] = self.name
+
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Wait until someone subscribes to ``imu`` or ``mag/raw`` (at most ``timeout_s``)."""
+        self._ensure_publishers()
+        deadline = time.monotonic() + timeout_s
+        while not self.service.stopping.is_set():
+            if any(p.zenoh_publisher.matching_status.matching for p in self._publishers.values()):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+        return False
+
+    def _publish(self, samples: list[Sample]) -> None:
+        if not samples or self.name is None:
+            return
+        self._ensure_publishers()
         try:
             imu, mag = blocks(self.name, samples)
         except (ValueError, messages.PayloadError) as exc:
@@ -199,6 +214,10 @@ class Acquisition:
         source = open_replay(path, speed, batch)
         if self.name is None:
             self.name = source.device_name()
+        if self.args.wait_subscriber > 0 and not self.wait_for_subscribers(
+            self.args.wait_subscriber
+        ):
+            self.service.log.warning("no_subscriber waited_s=%.1f", self.args.wait_subscriber)
         self.info.update(state="replaying", file=path)
         assembler = getattr(source, "assembler", None)
         for samples in source.batches(self.service.stopping.is_set):
@@ -280,6 +299,10 @@ def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) 
     parser.add_argument(
         "--exit-after-replay", action="store_true", help="stop when the replay ends"
     )
+    parser.add_argument(
+        "--wait-subscriber", type=float, default=0.0, metavar="S",
+        help="replay: wait up to S seconds for a subscriber before starting",
+    )  # fmt: skip
     parser.add_argument(
         "--scenario", choices=emulator.SCENARIOS, default="walk_rectangle",
         help="motion of the embedded emulator (--device emulate)",

@@ -1,0 +1,128 @@
+"""Replay sources (MT byte logs, foot-walk CSV) and `magstep acquire --device replay:FILE`."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import PROJECT_ROOT, free_port, magstep_command, shared_data_path
+
+from common import bus, keys, messages
+from common.mt.frame import FrameParser
+from common.mt.mtdata2 import MTData2Decoder
+from services.acquisition.replay import (
+    FootCsvReplay,
+    MTLogReplay,
+    ReplayError,
+    open_replay,
+    read_foot_csv,
+)
+
+IMU_CAPTURE = "xsens/mtig710-float32-imu/output.bin"
+FOOT = "foot/pyshoe-vicon-2017-11-27-11-13-10.csv"
+
+
+@pytest.mark.data
+def test_mt_log_replay_gives_every_sample_with_unwrapped_time():
+    path = shared_data_path(IMU_CAPTURE)
+    replay = MTLogReplay(str(path), speed=None, batch=7)
+    samples = [s for batch in replay.batches() for s in batch]
+    assert len(samples) == 100
+    assert [s.counter for s in samples] == list(range(43398, 43498))
+    t_device = np.array([s.t_device for s in samples])
+    inertial = np.array([s.acc is not None for s in samples])
+    assert np.all(np.diff(t_device[inertial]) > 0) and not inertial.all()
+    assert np.array_equal(t_device, np.array([s.sample_time_fine for s in samples]) / 10_000)
+    frames = FrameParser().feed(path.read_bytes())
+    decoder = MTData2Decoder()
+    for sample, frame in zip(samples, frames, strict=True):
+        items = decoder.decode(frame.payload)
+        assert sample.acc == items.get("Acceleration") and sample.gyr == items.get("RateOfTurn")
+        assert sample.delta_q == items.get("DeltaQ") and sample.status == items.get("StatusWord")
+        assert sample.sample_time_fine == items["SampleTimeFine"]
+    assert replay.device_name() == "output"
+    paced = [s for batch in MTLogReplay(str(path), speed=100.0).batches() for s in batch]
+    assert [s.counter for s in paced] == [s.counter for s in samples]
+
+
+@pytest.mark.data
+def test_foot_csv_replay():
+    path = shared_data_path(FOOT)
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    replay = open_replay(str(path), speed=None, batch=500)
+    assert isinstance(replay, FootCsvReplay)
+    samples = [s for batch in replay.batches() for s in batch]
+    assert len(samples) == len(data)
+    assert samples[10].acc == tuple(data[10, 1:4]) and samples[10].gyr == tuple(data[10, 4:7])
+    assert samples[10].t_device == data[10, 0] and samples[10].counter == 10
+    assert replay.device_name() == "pyshoe-vicon-2017-11-27-11-13-10"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("time,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n", "header must be"),
+        ("t,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.01,1,2,x,4,5,6\n", "could not convert"),
+        ("t,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5\n", "columns"),
+        ("t,ax,ay,az,gx,gy,gz\n", "no samples"),
+        ("t,ax,ay,az,gx,gy,gz\n0,1,2,3,4,5,6\n0.01,1,nan,3,4,5,6\n", "line 3"),
+    ],
+)
+def test_bad_csv_is_a_clear_error(tmp_path, text, message):
+    path = tmp_path / "walk.csv"
+    path.write_text(text)
+    with pytest.raises(ReplayError, match=message):
+        read_foot_csv(path)
+
+
+def test_missing_replay_file(tmp_path):
+    with pytest.raises(ReplayError, match="not found"):
+        open_replay(str(tmp_path / "none.bin"))
+    result = subprocess.run(
+        magstep_command("acquire", "--device", f"replay:{tmp_path / 'none.bin'}"),
+        cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2 and "not found" in result.stderr
+
+
+@pytest.mark.data
+@pytest.mark.e2e
+def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
+    path = shared_data_path(IMU_CAPTURE)
+    received: list[messages.ImuBlock] = []
+    lock = threading.Lock()
+
+    def on_imu(sample: zenoh.Sample) -> None:
+        with lock:
+            received.append(messages.decode(bus.sample_bytes(sample), "imu"))
+
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
+    try:
+        session.declare_subscriber(keys.imu("magstep", "cap1"), on_imu)
+        result = subprocess.run(
+            magstep_command(
+                "acquire", "--device", f"replay:{path}", "--name", "cap1", "--fast",
+                "--block", "25", "--exit-after-replay", "--wait-subscriber", "20",
+                "--connect", router_endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
+            ),
+            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120, check=False,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        from conftest import wait_until
+
+        assert wait_until(lambda: sum(len(b) for b in received) >= 96, 20), result.stderr
+    finally:
+        session.close()
+    frames = FrameParser().feed(path.read_bytes())
+    decoder = MTData2Decoder()
+    inertial = [(decoder.decode(f.payload)) for f in frames]
+    inertial = [i for i in inertial if "Acceleration" in i and "RateOfTurn" in i]
+    counters = np.concatenate([b.counter for b in received])
+    assert list(counters) == [i["PacketCounter"] for i in inertial]
+    acc = np.concatenate([b.acc for b in received])
+    expected = np.array([i["Acceleration"] for i in inertial])
+    assert np.array_equal(acc, expected)
+    assert all(b.delta_q is not None and b.status is not None for b in received)
