@@ -91,3 +91,55 @@ def test_service_navigates_published_walk(tmp_path):
     log = (tmp_path / "nav.log").read_text()
     assert "filter_restart" in log
     assert "rejected" in log
+
+
+def test_service_uses_corrected_magnetometer_when_present(tmp_path):
+    from common.sim.scenarios import walk_rectangle
+    from common.sim.sensors import ImuModel, MagnetometerModel, simulate
+
+    truth = walk_rectangle(10.0, 5.0, laps=1, rate_hz=100.0)
+    data = simulate(truth, ImuModel.mti_g710(), MagnetometerModel(noise_ut=0.3), seed=5)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    nav = start_magstep("navigate", "serve", "--connect", endpoint, log_path=tmp_path / "nav.log")
+    poses: list[messages.PoseBlock] = []
+    lock = threading.Lock()
+
+    def on_pose(sample):
+        with lock:
+            poses.append(messages.decode(bus.sample_bytes(sample), "pose"))
+
+    try:
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+            session.declare_subscriber("magstep/dev/foot2/pose", on_pose)
+            imu_pub = bus.declare_publisher(session, "magstep/dev/foot2/imu")
+            mag_pub = bus.declare_publisher(session, "magstep/dev/foot2/mag/corrected")
+            assert wait_until(lambda: imu_pub.matching_status.matching, 30)
+            assert wait_until(lambda: mag_pub.matching_status.matching, 30)
+            n = len(data.t)
+            for i in range(0, n, 20):
+                s = slice(i, i + 20)
+                count = len(data.t[s])
+                mag_pub.put(messages.encode(messages.MagBlock(
+                    device="foot2", t_device=data.t[s], counter=np.arange(i, i + count),
+                    t_host=np.full(count, time.time()), magnetic_field=data.mag[s], unit="uT",
+                    calibration_version=1)))  # fmt: skip
+                imu_pub.put(messages.encode(
+                    imu_block(data.t[s], data.acc[s], data.gyr[s], i, device="foot2")))  # fmt: skip
+
+            def done():
+                with lock:
+                    return any(p.t_device[-1] >= data.t[-60] for p in poses)
+
+            assert wait_until(done, 30), (tmp_path / "nav.log").read_text()
+    finally:
+        for proc in (nav, router):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(10)
+    with lock:
+        merged = messages.concatenate(poses)
+        aided = [p.mag_aided for p in poses]
+    assert sum(aided) > 0.9 * len(aided)
+    assert merged.heading_update.sum() >= 5
+    assert np.linalg.norm(merged.position[-1, :2] - truth.position[-1, :2]) < 0.5

@@ -4,7 +4,8 @@ Devices are discovered from the keys `{ns}/dev/*/imu`. Each IMU sample is paired
 corrected magnetometer sample of the same packet counter when mag/corrected is flowing for that
 device (an IMU sample waits at most MAG_WAIT_S of device time for its partner); without it the
 filter runs on ZUPT alone and every pose says so (`mag_aided` false). Poses go out on
-`{ns}/dev/{dev}/pose` at most MAX_POSE_RATE_HZ, plus one at each stance onset. A jump of the device
+`{ns}/dev/{dev}/pose` at most MAX_POSE_RATE_HZ, plus one at each stance onset and at each heading
+update. A jump of the device
 clock by more than RESTART_GAP_S (or backwards) restarts that device's filter.
 """
 
@@ -115,13 +116,15 @@ class DeviceNavigation:
         return self._select(out)
 
     def _select(self, out: np.ndarray) -> list[np.ndarray]:
-        """Rows to publish: at most one per min_interval_s, and every stance onset."""
+        """Rows to publish: at most one per min_interval_s, every stance onset and every row
+        with a heading update (both once per stride)."""
         chosen = []
         for row in out:
             stance = row[K.O_STANCE] > 0.5
             onset = stance and not self.last_stance
             self.last_stance = stance
-            if onset or row[K.O_T] - self.last_published_t >= self.min_interval_s:
+            due = row[K.O_T] - self.last_published_t >= self.min_interval_s - 1e-9
+            if onset or due or row[K.O_HEADING_UPDATE] > 0.5:
                 chosen.append(row)
                 self.last_published_t = row[K.O_T]
         return chosen
