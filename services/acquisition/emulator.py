@@ -363,7 +363,7 @@ class EmulatedMTi:
             self._enter_measurement(now)
         if self.state != "measurement" or self._measure_start is None:
             return out
-        due = int((now - self._measure_start) * self.rate_hz) + 1
+        due = math.floor((now - self._measure_start) * self.rate_hz + 1e-6) + 1
         if due - self._next_index > max_frames:
             skipped = due - max_frames - self._next_index
             self._next_index += skipped
