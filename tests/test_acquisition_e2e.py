@@ -131,3 +131,38 @@ def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):
         if acquire is not None:
             stop(acquire)
         stop(emulate)
+
+
+def test_embedded_emulator_device(tmp_path, router_endpoint):
+    """`--device emulate`: the service runs its own emulated MTi on a pty and configures it."""
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
+    collector = Collector()
+    session.declare_subscriber(keys.imu("magstep", "foot"), collector.on_imu)
+    session.declare_subscriber(keys.mag_raw("magstep", "foot"), collector.on_mag)
+    acquire = start_magstep(
+        "acquire", "--device", "emulate", "--name", "foot", "--inertial-rate", "200",
+        "--scenario", "walk_straight", "--connect", router_endpoint,
+        "--listen", f"tcp/127.0.0.1:{free_port()}", "--instance", "embedded",
+        log_path=tmp_path / "acquire.log",
+    )  # fmt: skip
+    try:
+        assert wait_until(lambda: len(collector.counters()) >= 100, 60), (
+            tmp_path / "acquire.log"
+        ).read_text()
+        assert wait_until(lambda: len(collector.counters("mag")) >= 20, 30)
+        imu_counters = collector.counters()
+        mag_counters = collector.counters("mag")
+        assert np.all(np.diff(imu_counters) == 1)
+        assert np.all(np.diff(mag_counters) == 2)
+        with collector.lock:
+            acc = np.concatenate([b.acc for b in collector.imu])
+        motion = SimulatedMotion(MotionSettings(scenario="walk_straight"), 200)
+        expected = np.array(
+            [np.float32(motion.value("Acceleration", int(c))) for c in imu_counters[: len(acc)]]
+        )
+        assert np.array_equal(acc, expected.astype(np.float64))
+        status = wait_until(lambda: query_status(session, "embedded"), 20)
+        assert status.details["output"][2].startswith("Acceleration|Float32|ENU@200")
+    finally:
+        session.close()
+        stop(acquire)
