@@ -156,10 +156,9 @@ def test_embedded_emulator_device(tmp_path, router_endpoint):
         assert np.all(np.diff(mag_counters) == 2)
         with collector.lock:
             acc = np.concatenate([b.acc for b in collector.imu])
+            counters = np.concatenate([b.counter for b in collector.imu])
         motion = SimulatedMotion(MotionSettings(scenario="walk_straight"), 200)
-        expected = np.array(
-            [np.float32(motion.value("Acceleration", int(c))) for c in imu_counters[: len(acc)]]
-        )
+        expected = np.array([np.float32(motion.value("Acceleration", int(c))) for c in counters])
         assert np.array_equal(acc, expected.astype(np.float64))
         status = wait_until(lambda: query_status(session, "embedded"), 20)
         assert status.details["output"][2].startswith("Acceleration|Float32|ENU@200")
