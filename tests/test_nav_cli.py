@@ -103,3 +103,47 @@ def test_unwritable_output(tmp_path):
     result = run(str(write_static_csv(tmp_path / "s.csv")), "--out", str(tmp_path / "no/dir/t.csv"))
     assert result.returncode != 0
     assert "cannot write" in result.stderr
+
+
+def test_navigate_mt_byte_log():
+    source = shared_data_path("xsens/mtig710-float32-imu/output.bin")
+    result = run(str(source), "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["samples"] == 96
+    assert summary["distance_walked_m"] < 0.01
+
+
+def test_navigate_mcap_recording(tmp_path):
+    from test_ins import walk_like
+
+    from common import messages
+    from common.ins.filter import navigate
+    from services.recorder.mcapio import RecordingWriter
+    from services.recorder.schemas import schema_for
+
+    t, acc, gyr = walk_like(n_steps=4)
+    with RecordingWriter(tmp_path / "rec") as writer:
+        for i in range(0, len(t), 50):
+            s = slice(i, i + 50)
+            n = len(t[s])
+            block = messages.ImuBlock(device="foot9", t_device=t[s], counter=np.arange(i, i + n),
+                                      t_host=np.full(n, 1.7e9), acc=acc[s], gyr=gyr[s])  # fmt: skip
+            writer.write("magstep/dev/foot9/imu", schema_for("imu"), messages.encode(block),
+                         int(1.7e18) + i, int(1.7e18) + i)  # fmt: skip
+        path = writer.current_path
+    result = run(str(path), "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    expected = navigate(t, acc, gyr)
+    assert np.allclose(summary["end_point_m"], expected.position[-1], atol=1e-5)
+    assert summary["steps"] == 4
+    assert "foot9" in summary["file"]
+
+
+def test_navigate_garbage_binary(tmp_path):
+    path = tmp_path / "noise.bin"
+    path.write_bytes(bytes(range(256)) * 40)
+    result = run(str(path))
+    assert result.returncode != 0
+    assert "Traceback" not in result.stderr

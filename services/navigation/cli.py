@@ -44,10 +44,10 @@ def params_from_args(args: argparse.Namespace, mag: bool):
 
 def _navigate_file(args: argparse.Namespace) -> int:
     from common.ins.filter import navigate
-    from services.navigation.files import InputError, read_foot_csv, write_track_csv
+    from services.navigation.files import InputError, read_recording_file, write_track_csv
 
     try:
-        recording = read_foot_csv(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
+        recording = read_recording_file(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
     except InputError as exc:
         print(f"magstep navigate: {exc}", file=sys.stderr)
         return 2
@@ -61,7 +61,7 @@ def _navigate_file(args: argparse.Namespace) -> int:
     if len(track.t) == 0:
         print(f"magstep navigate: {args.file}: no usable samples", file=sys.stderr)
         return 2
-    summary = {"file": str(args.file), **track.summary()}
+    summary = {"file": recording.source, **track.summary()}
     if args.out:
         try:
             write_track_csv(args.out, track)
@@ -80,7 +80,8 @@ def _navigate_file(args: argparse.Namespace) -> int:
         print(f"end from start     {summary['end_distance_from_start_m']:.3f} m (horizontal)")
         print(f"steps              {summary['steps']}")
         print(f"mounting           {summary['mounting']}")
-        skipped = ("file", "samples", "duration_s", "distance_walked_m", "end_point_m")
+        skipped = ("file", "samples", "duration_s", "distance_walked_m", "end_point_m", "steps")
+        skipped += ("end_distance_from_start_m", "mounting")
         others = {k: v for k, v in summary.items() if k not in skipped}
         print("counters           " + " ".join(f"{k}={v}" for k, v in others.items()))
     return 0
@@ -108,7 +109,11 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
         description="magstep navigate FILE [--mag] [--out TRACK.csv] [--json], "
         "or magstep navigate serve [bus options]",
     )
-    nav.add_argument("file", metavar="FILE|serve", help="foot CSV t,ax,ay,az,gx,gy,gz[,mx,my,mz]")
+    nav.add_argument(
+        "file",
+        metavar="FILE|serve",
+        help="foot CSV t,ax,ay,az,gx,gy,gz[,mx,my,mz], MT byte log or MCAP recording",
+    )
     nav.add_argument("--mag", action="store_true", help="magnetometer heading updates")
     nav.add_argument("--out", metavar="TRACK.csv", help="write the track")
     nav.add_argument("--json", action="store_true", help="print the summary as JSON")

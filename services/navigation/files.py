@@ -95,6 +95,118 @@ def read_foot_csv(
     )
 
 
+MCAP_MAGIC = b"\x89MCAP"
+MT_PREAMBLE = b"\xfa\xff"
+
+
+def read_recording_file(
+    path: str | pathlib.Path, acc_unit: str = "m/s2", gyro_unit: str = "rad/s"
+) -> ImuRecording:
+    """A foot CSV, an MT byte log (MTData2 frames) or an MCAP recording, told by content."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    with open(path, "rb") as handle:
+        head = handle.read(4096)
+    if head.startswith(MCAP_MAGIC):
+        return read_mcap_recording(path)
+    if MT_PREAMBLE in head and b"\x00" in head:
+        return read_mt_log(path)
+    return read_foot_csv(path, acc_unit=acc_unit, gyro_unit=gyro_unit)
+
+
+def _finish(t, acc, gyr, mag, source: str, what: str) -> ImuRecording:
+    if len(t) < MIN_SAMPLES:
+        raise InputError(f"{source}: {len(t)} {what}, at least {MIN_SAMPLES} are needed")
+    mag_arr = np.asarray(mag, dtype=np.float64)
+    has_mag = bool(np.isfinite(mag_arr).all(axis=1).any())
+    return ImuRecording(
+        t=np.asarray(t, dtype=np.float64),
+        acc=np.asarray(acc, dtype=np.float64),
+        gyr=np.asarray(gyr, dtype=np.float64),
+        mag=mag_arr if has_mag else None,
+        source=source,
+    )
+
+
+def read_mt_log(path: str | pathlib.Path) -> ImuRecording:
+    """Samples of an MT byte log: Acceleration (m/s²), RateOfTurn (rad/s) and MagneticField
+    (device units, uncalibrated) of each MTData2 packet, on the unwrapped SampleTimeFine clock."""
+    import time
+
+    from common.mt.frame import FrameParser
+    from common.mt.mtdata2 import MTData2Decoder
+    from common.mt.samples import SampleAssembler
+    from common.mt.tables import mid
+
+    parser = FrameParser()
+    decoder = MTData2Decoder()
+    assembler = SampleAssembler()
+    t, acc, gyr, mag = [], [], [], []
+    mtdata2 = mid("MTData2")
+    nan3 = (np.nan, np.nan, np.nan)
+    with open(path, "rb") as log:
+        while True:
+            chunk = log.read(1 << 16)
+            frames = parser.feed(chunk) if chunk else parser.finish()
+            for frame in frames:
+                if frame.mid != mtdata2:
+                    continue
+                try:
+                    sample = assembler.add(decoder.decode(frame.payload), time.time())
+                except ValueError:
+                    continue
+                if sample is None or sample.acc is None or sample.gyr is None:
+                    continue
+                t.append(sample.t_device)
+                acc.append(sample.acc)
+                gyr.append(sample.gyr)
+                mag.append(sample.mag if sample.mag is not None else nan3)
+            if not chunk:
+                break
+    return _finish(t, acc, gyr, np.reshape(mag, (-1, 3)), str(path), "inertial MTData2 packets")
+
+
+def read_mcap_recording(path: str | pathlib.Path, device: str | None = None) -> ImuRecording:
+    """imu blocks of one device (the first seen, unless named) from an MCAP recording, with its
+    mag/corrected samples matched by packet counter when the recording has them."""
+    from common import messages
+    from services.recorder.mcapio import RecordingReader
+
+    try:
+        reader = RecordingReader(path)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
+    imu_blocks, mag_by_counter = [], {}
+    for record in reader.messages():
+        parts = record.topic.split("/")
+        if len(parts) < 4 or parts[1] != "dev":
+            continue
+        dev, stream = parts[2], "/".join(parts[3:])
+        if stream not in ("imu", "mag/corrected"):
+            continue
+        if device is None and stream == "imu":
+            device = dev
+        if dev != device:
+            continue
+        try:
+            block = messages.decode(record.data, "imu" if stream == "imu" else "mag")
+        except messages.PayloadError:
+            continue
+        if stream == "imu":
+            imu_blocks.append(block)
+        else:
+            for counter, field in zip(block.counter, block.magnetic_field, strict=True):
+                mag_by_counter[int(counter)] = field
+    if not imu_blocks:
+        raise InputError(f"{path}: no imu messages in the recording")
+    imu = messages.concatenate(imu_blocks)
+    mag = np.array(
+        [mag_by_counter.get(int(c), (np.nan, np.nan, np.nan)) for c in imu.counter], dtype=float
+    ).reshape(-1, 3)
+    return _finish(imu.t_device, imu.acc, imu.gyr, mag, f"{path} device {device}", "imu samples")
+
+
 def write_track_csv(path: str | pathlib.Path, track: NavTrack) -> None:
     """Write TRACK_COLUMNS: t s, position m, velocity m/s, quaternion wxyz, yaw rad, stance 0/1."""
     table = np.column_stack(
