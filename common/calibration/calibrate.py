@@ -20,7 +20,7 @@ from dataclasses import field as dataclass_field
 
 import numpy as np
 
-from common.calibration.conic import K_PAPER, Quadric, fit_quadric, search_k
+from common.calibration.conic import K_PAPER, Quadric, fit_quadric, prepare, search_k
 from common.calibration.ellipsoid import Ellipsoid, ellipsoid_from_quadric, sphere_fit
 from common.calibration.errors import NotAnEllipsoid
 from common.calibration.field import GeomagneticField, normalised_field
@@ -117,8 +117,9 @@ def paper_fit(samples: np.ndarray, k_search: bool = True) -> Quadric:
     """Constrained fit with k = 4; with k_search, Li & Griffiths' search result when it fits the
     samples more tightly (smaller RMS relative radial residual)."""
     q4: Quadric | None
+    prepared = prepare(samples)
     try:
-        q4 = fit_quadric(samples, k=K_PAPER)
+        q4 = fit_quadric(prepared, k=K_PAPER)
         if not q4.is_ellipsoid():
             q4 = None
     except np.linalg.LinAlgError:
@@ -128,7 +129,7 @@ def paper_fit(samples: np.ndarray, k_search: bool = True) -> Quadric:
             raise NotAnEllipsoid("k = 4 fit failed")
         return q4
     try:
-        qk, _ = search_k(samples)
+        qk, _ = search_k(prepared)
     except np.linalg.LinAlgError:
         qk = None
     candidates = [q for q in (q4, qk) if q is not None]

@@ -58,11 +58,17 @@ class Quadric:
 
 def design_matrix(samples: np.ndarray) -> np.ndarray:
     """Rows [x², y², z², 2yz, 2xz, 2xy, 2x, 2y, 2z, 1] of the (n, 3) samples."""
+    samples = np.asarray(samples, dtype=float)
     x, y, z = samples[:, 0], samples[:, 1], samples[:, 2]
-    one = np.ones_like(x)
-    return np.column_stack(
-        (x * x, y * y, z * z, 2 * y * z, 2 * x * z, 2 * x * y, 2 * x, 2 * y, 2 * z, one)
-    )
+    d = np.empty((len(samples), 10))
+    np.multiply(samples, samples, out=d[:, 0:3])
+    np.multiply(y, z, out=d[:, 3])
+    np.multiply(x, z, out=d[:, 4])
+    np.multiply(x, y, out=d[:, 5])
+    d[:, 3:6] *= 2.0
+    np.multiply(samples, 2.0, out=d[:, 6:9])
+    d[:, 9] = 1.0
+    return d
 
 
 def constraint_matrix(k: float = K_PAPER) -> np.ndarray:
@@ -83,7 +89,8 @@ def constraint_value(coefficients: np.ndarray, k: float = K_PAPER) -> float:
 def normalisation(samples: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre μ and scale s (RMS distance from μ) used for the change of variables x̃ = (x − μ)/s."""
     centre = samples.mean(axis=0)
-    scale = float(np.sqrt(np.mean(np.sum((samples - centre) ** 2, axis=1))))
+    centred = samples - centre
+    scale = float(np.sqrt(np.einsum("ij,ij->", centred, centred) / max(len(samples), 1)))
     return centre, (scale if scale > 0 else 1.0)
 
 
@@ -135,12 +142,27 @@ def fit_quadric_from_scatter(
     return Quadric(coefficients, max(distance, 0.0) * scale**4, float(k), count)
 
 
-def fit_quadric(samples: np.ndarray, k: float = K_PAPER) -> Quadric:
-    """Least-squares quadric under k J − I² = 1 (the paper's fit for k = 4) of (n, 3) samples."""
+@dataclass(frozen=True)
+class Prepared:
+    """Normalisation and scatter matrix of a sample set, shared by fits for several k."""
+
+    centre: np.ndarray
+    scale: float
+    scatter: np.ndarray
+    count: int
+
+
+def prepare(samples: np.ndarray) -> Prepared:
+    """Centre, scale and S = D̃ᵀD̃ of (n, 3) samples."""
     samples = np.asarray(samples, dtype=float)
     centre, scale = normalisation(samples)
-    scatter = scatter_matrix(samples, centre, scale)
-    return fit_quadric_from_scatter(scatter, centre, scale, len(samples), k)
+    return Prepared(centre, scale, scatter_matrix(samples, centre, scale), len(samples))
+
+
+def fit_quadric(samples: np.ndarray | Prepared, k: float = K_PAPER) -> Quadric:
+    """Least-squares quadric under k J − I² = 1 (the paper's fit for k = 4) of (n, 3) samples."""
+    p = samples if isinstance(samples, Prepared) else prepare(samples)
+    return fit_quadric_from_scatter(p.scatter, p.centre, p.scale, p.count, k)
 
 
 def ellipsoid_check(coefficients: np.ndarray) -> bool:
@@ -159,7 +181,7 @@ def ellipsoid_check(coefficients: np.ndarray) -> bool:
 
 
 def search_k(
-    samples: np.ndarray, k_max: float = K_MAX, iterations: int = 40
+    samples: np.ndarray | Prepared, k_max: float = K_MAX, iterations: int = 40
 ) -> tuple[Quadric, list[tuple[float, bool]]]:
     """Li & Griffiths' search over k for ellipsoids that k = 4 does not admit.
 
@@ -168,10 +190,8 @@ def search_k(
     in [4, k_max] whose solution is still an ellipsoid (bisection in log k), and the trace of
     (k, is_ellipsoid) tried.
     """
-    samples = np.asarray(samples, dtype=float)
-    centre, scale = normalisation(samples)
-    scatter = scatter_matrix(samples, centre, scale)
-    n = len(samples)
+    p = samples if isinstance(samples, Prepared) else prepare(samples)
+    scatter, centre, scale, n = p.scatter, p.centre, p.scale, p.count
     trace: list[tuple[float, bool]] = []
 
     def attempt(k: float) -> Quadric | None:

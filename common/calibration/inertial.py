@@ -21,6 +21,8 @@ from common.calibration.lm import levenberg_marquardt
 
 STATIC_TOLERANCE = 0.05
 MIN_STATIC = 20
+BOOTSTRAP_SAMPLES = 3000
+COARSE_SAMPLES = 5000
 
 
 @dataclass(frozen=True)
@@ -85,18 +87,22 @@ def _residuals(
     norm = np.sqrt(np.einsum("ij,ij->i", y, y))
     u = y / norm[:, None]
     n = len(mag)
-    j_mag = np.zeros((n, 13))
-    j_mag[:, :9] = w_magnitude * (u[:, :, None] * e[:, None, :]).reshape(n, 9)
-    j_mag[:, 9:12] = -w_magnitude * (u @ k)
     e_s = mag_static - b
     n_s = len(mag_static)
-    j_dot = np.zeros((n_s, 13))
-    j_dot[:, :9] = w_dot * (up[:, :, None] * e_s[:, None, :]).reshape(n_s, 9)
-    j_dot[:, 9:12] = -w_dot * (up @ k)
+    jac = np.empty((n + n_s, 13))
+    j_mag, j_dot = jac[:n], jac[n:]
+    j_mag[:, :9].reshape(n, 3, 3)[:] = u[:, :, None] * e[:, None, :]
+    j_mag[:, :9] *= w_magnitude
+    np.multiply(u @ k, -w_magnitude, out=j_mag[:, 9:12])
+    j_mag[:, 12] = 0.0
+    j_dot[:, :9].reshape(n_s, 3, 3)[:] = up[:, :, None] * e_s[:, None, :]
+    j_dot[:, :9] *= w_dot
+    np.multiply(up @ k, -w_dot, out=j_dot[:, 9:12])
     j_dot[:, 12] = -w_dot
-    r_mag = w_magnitude * (norm - field)
-    r_dot = w_dot * (np.einsum("ij,ij->i", up, e_s @ k.T) - x[12])
-    return np.concatenate((r_mag, r_dot)), np.vstack((j_mag, j_dot))
+    r = np.empty(n + n_s)
+    np.multiply(norm - field, w_magnitude, out=r[:n])
+    np.multiply(np.einsum("ij,ij->i", up, e_s @ k.T) - x[12], w_dot, out=r[n:])
+    return r, jac
 
 
 def _levels(x: np.ndarray, mag: np.ndarray, mag_static: np.ndarray, up: np.ndarray, field: float):
@@ -159,12 +165,14 @@ def calibrate_with_gravity(
     `starts` are initial (hard_iron, symmetric soft iron) pairs from magnitude-only fits; each is
     combined with the signed axis permutation that makes ĝᵀh most constant, refined, and the one
     of least residual kept. Magnitude rows use every sample, dot-product rows the samples at rest
-    (see `static_mask`); weights are re-estimated from the residual levels `rounds` times.
+    (see `static_mask`); weights are re-estimated from the residual levels `rounds` times, on at
+    most COARSE_SAMPLES samples, then one final refinement uses every sample.
 
     With partial rotations the least-squares estimate carries a second-order errors-in-variables
     bias (∝ σ², several tenths of a µT at 0.3 µT noise along the vertical); it is removed by a
-    parametric bootstrap: `bias_rounds` noise-free reconstructions plus noise of the estimated
-    level are refitted and the mean shift subtracted (Efron & Tibshirani 1993, ch. 10).
+    parametric bootstrap: `bias_rounds` noise-free reconstructions (of at most BOOTSTRAP_SAMPLES
+    samples: the bias does not shrink with n) plus noise of the estimated level are refitted and
+    the mean shift subtracted (Efron & Tibshirani 1993, ch. 10).
     ValueError when fewer than MIN_STATIC samples are at rest.
     """
     mag = np.asarray(mag, dtype=float)
@@ -175,28 +183,37 @@ def calibrate_with_gravity(
     m_s = mag[mask]
     up = up_all[mask]
     rotations = signed_permutations()
+    rng = np.random.default_rng(seed)
+    coarse = np.sort(rng.choice(len(mag), min(len(mag), COARSE_SAMPLES), replace=False))
+    c_mag, c_mask = mag[coarse], mask[coarse]
+    c_static, c_up = c_mag[c_mask], up_all[coarse][c_mask]
     best: tuple[float, np.ndarray, int] | None = None
     for hard_iron, soft_iron in starts:
-        h = (m_s - hard_iron) @ soft_iron.T
-        spreads = [np.std(np.einsum("ij,ij->i", up, h @ r.T)) for r in rotations]
+        h = (c_static - hard_iron) @ soft_iron.T
+        spreads = [np.std(np.einsum("ij,ij->i", c_up, h @ r.T)) for r in rotations]
         r0 = rotations[int(np.argmin(spreads))]
-        delta = float(np.mean(np.einsum("ij,ij->i", up, h @ r0.T)))
+        delta = float(np.mean(np.einsum("ij,ij->i", c_up, h @ r0.T)))
         x = np.concatenate(((r0 @ soft_iron).ravel(), hard_iron, [delta]))
-        x, iterations = _refine(x, mag, m_s, up, field, rounds)
-        level_mag, level_dot = _levels(x, mag, m_s, up, field)
+        x, iterations = _refine(x, c_mag, c_static, c_up, field, rounds)
+        level_mag, level_dot = _levels(x, c_mag, c_static, c_up, field)
         score = level_mag**2 + level_dot**2
         if best is None or score < best[0]:
             best = (score, x, iterations)
     assert best is not None
     _, x, iterations = best
+    if len(coarse) < len(mag):
+        x, more = _refine(x, mag, m_s, up, field, 1)
+        iterations += more
     if bias_rounds > 0:
-        rng = np.random.default_rng(seed)
-        clean = _noise_free(x, mag, up_all, mask, field)
+        keep = np.sort(rng.choice(len(mag), min(len(mag), BOOTSTRAP_SAMPLES), replace=False))
+        sub_mask = mask[keep]
+        clean = _noise_free(x, mag[keep], up_all[keep], sub_mask, field)
         sigma = _raw_noise(x, mag, field)
+        sub_up = up_all[keep][sub_mask]
         shifts = []
         for _ in range(bias_rounds):
             noisy = clean + rng.normal(0.0, sigma, clean.shape)
-            x_b, _ = _refine(x.copy(), noisy, noisy[mask], up, field, 1)
+            x_b, _ = _refine(x.copy(), noisy, noisy[sub_mask], sub_up, field, 1)
             shifts.append(x_b - x)
         x = x - np.mean(shifts, axis=0)
     level_mag, level_dot = _levels(x, mag, m_s, up, field)

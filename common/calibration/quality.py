@@ -27,8 +27,8 @@ def coverage(vectors: np.ndarray, bins: int = COVERAGE_BINS) -> float:
     vectors = np.asarray(vectors, dtype=float)
     if len(vectors) == 0:
         return 0.0
-    occupied = np.unique(bin_indices(vectors, sphere_bins(bins)))
-    return float(len(occupied) / bins)
+    occupied = np.bincount(bin_indices(vectors, sphere_bins(bins)), minlength=bins) > 0
+    return float(occupied.sum() / bins)
 
 
 def radial_errors(corrected: np.ndarray, field: float) -> np.ndarray:

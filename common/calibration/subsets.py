@@ -32,7 +32,7 @@ def relative_radial_residual(samples: np.ndarray, quadric: Quadric) -> np.ndarra
     """√((m − b)ᵀ A (m − b)) − 1 per sample for the ellipsoid of `quadric` (A normalised to 1)."""
     ellipsoid = ellipsoid_from_quadric(quadric)
     e = samples - ellipsoid.centre
-    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", e, ellipsoid.shape, e), 0.0)) - 1.0
+    return np.sqrt(np.maximum(np.einsum("ij,ij->i", e @ ellipsoid.shape, e), 0.0)) - 1.0
 
 
 def robust_scale(values: np.ndarray) -> float:
