@@ -355,3 +355,31 @@ def test_qmc5883l_needs_the_k_search():
     assert cal.quality["k"] > 4.0
     assert spread <= 2.81 < spread4
     assert calibrate(mag, method="ml").quality["magnitude_spread_percent"] <= 2.81
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_simulator_tilted_rotation_with_accelerometer(seed):
+    """The same figure on the shared simulator's foot-like motion (accelerometer with motion)."""
+    from common.sim import scenarios, sensors
+
+    rng = np.random.default_rng(seed)
+    b, f = sensors.random_distortion(rng, 40.0, 0.2)
+    model = sensors.MagnetometerModel(
+        hard_iron=b, soft_iron=f, field_ut=B, inclination_deg=64.0, noise_ut=0.3
+    )
+    data = sensors.simulate(
+        scenarios.tilted_rotation(max_tilt_deg=40.0, rate_hz=50.0),
+        sensors.ImuModel.mti_g710(),
+        model,
+        seed=seed,
+    )
+    assert len(data.mag) == 3000
+    with_acc = calibrate(data.mag, data.acc, given_field(B), method="auto")
+    paper = calibrate(data.mag, field=given_field(B), method="paper")
+    print(
+        f"simulator tilts seed={seed}: accel {hard_iron_error(with_acc, b):.3f} uT, "
+        f"paper {hard_iron_error(paper, b):.3f} uT"
+    )
+    assert with_acc.method == "accel"
+    assert hard_iron_error(with_acc, b) <= 0.5
+    assert hard_iron_error(paper, b) > 1.0
