@@ -86,6 +86,26 @@ def _rotation_matrix_rows(q: np.ndarray) -> np.ndarray:
     return r
 
 
+ORIGIN_LAT_DEG, ORIGIN_LON_DEG, ORIGIN_ALTITUDE_M, GEOID_HEIGHT_M = 52.0, 5.0, 45.0, 43.0
+"""Where the emulated device stands at the scenario's origin (WGS-84 degrees, metres)."""
+EARTH_RADIUS_M = 6_371_000.0
+WGS84_A_M = 6_378_137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+def _ecef(lat_lon_deg: np.ndarray, altitude_m: np.ndarray) -> np.ndarray:
+    """WGS-84 geodetic to Earth-centred Earth-fixed coordinates (m)."""
+    lat, lon = np.radians(lat_lon_deg[:, 0]), np.radians(lat_lon_deg[:, 1])
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+    return np.column_stack(
+        [
+            (n + altitude_m) * np.cos(lat) * np.cos(lon),
+            (n + altitude_m) * np.cos(lat) * np.sin(lon),
+            (n * (1.0 - WGS84_E2) + altitude_m) * np.sin(lat),
+        ]
+    )
+
+
 def _from_enu(vectors: np.ndarray, coordinates: int) -> np.ndarray:
     if coordinates == mtdata2.NED:
         return np.column_stack([vectors[:, 1], vectors[:, 0], -vectors[:, 2]])
@@ -157,6 +177,12 @@ class SimulatedMotion:
 
         free_acc = rotation.rotate(q, data.acc) + gravity
         self.length = len(trajectory)
+        latitude = ORIGIN_LAT_DEG + np.degrees(trajectory.position[:, 1] / EARTH_RADIUS_M)
+        longitude = ORIGIN_LON_DEG + np.degrees(
+            trajectory.position[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
+        )
+        lat_lon = np.column_stack([latitude, longitude])
+        altitude = ORIGIN_ALTITUDE_M + trajectory.position[:, 2]
         self._real: dict[str, np.ndarray] = {
             "Acceleration": data.acc,
             "AccelerationHR": data.acc,
@@ -172,15 +198,10 @@ class SimulatedMotion:
             "FreeAcceleration": free_acc,
             "VelocityXYZ": trajectory.velocity,
             "Temperature": np.full(self.length, 25.0),
-            "AltitudeEllipsoid": 40.0 + trajectory.position[:, 2],
-            "AltitudeMsl": 0.0 + trajectory.position[:, 2],
-            "LatLon": np.column_stack(
-                [
-                    52.0 + trajectory.position[:, 1] / 111_320.0,
-                    5.0 + trajectory.position[:, 0] / (111_320.0 * math.cos(math.radians(52))),
-                ]
-            ),
-            "PositionEcef": np.zeros((self.length, 3)),
+            "AltitudeEllipsoid": altitude,
+            "AltitudeMsl": altitude - GEOID_HEIGHT_M,
+            "LatLon": lat_lon,
+            "PositionEcef": _ecef(lat_lon, altitude),
         }
         self._frames = {"VelocityXYZ", "FreeAcceleration"}
 
