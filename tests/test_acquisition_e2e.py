@@ -140,7 +140,7 @@ def test_embedded_emulator_device(tmp_path, router_endpoint):
     session.declare_subscriber(keys.imu("magstep", "foot"), collector.on_imu)
     session.declare_subscriber(keys.mag_raw("magstep", "foot"), collector.on_mag)
     acquire = start_magstep(
-        "acquire", "--device", "emulate", "--name", "foot", "--inertial-rate", "200",
+        "acquire", "--device", "emulate", "--name", "foot", "--inertial-rate", "200", "--deltas",
         "--scenario", "walk_straight", "--connect", router_endpoint,
         "--listen", f"tcp/127.0.0.1:{free_port()}", "--instance", "embedded",
         log_path=tmp_path / "acquire.log",
@@ -156,12 +156,16 @@ def test_embedded_emulator_device(tmp_path, router_endpoint):
         assert np.all(np.diff(mag_counters) == 2)
         with collector.lock:
             acc = np.concatenate([b.acc for b in collector.imu])
+            delta_q = np.concatenate([b.delta_q for b in collector.imu])
             counters = np.concatenate([b.counter for b in collector.imu])
         motion = SimulatedMotion(MotionSettings(scenario="walk_straight"), 200)
         expected = np.array([np.float32(motion.value("Acceleration", int(c))) for c in counters])
         assert np.array_equal(acc, expected.astype(np.float64))
+        expected = np.array([np.float32(motion.value("DeltaQ", int(c))) for c in counters])
+        assert np.array_equal(delta_q, expected.astype(np.float64))
         status = wait_until(lambda: query_status(session, "embedded"), 20)
         assert status.details["output"][2].startswith("Acceleration|Float32|ENU@200")
+        assert status.details["output"][4].startswith("DeltaV|Float32|ENU@200")
     finally:
         session.close()
         stop(acquire)

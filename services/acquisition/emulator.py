@@ -44,12 +44,16 @@ SCENARIOS = ("walk_rectangle", "walk_straight", "walk_figure_eight", "calibratio
 
 
 def default_output(
-    rate_hz: int = 100, inertial_rate_hz: int | None = None, precision: int = mtdata2.FLOAT32
+    rate_hz: int = 100,
+    inertial_rate_hz: int | None = None,
+    precision: int = mtdata2.FLOAT32,
+    deltas: bool = False,
 ) -> list[OutputSetting]:
     """The acquisition defaults: Acceleration, RateOfTurn (at ``inertial_rate_hz``, default
-    ``rate_hz``), MagneticField (at ``rate_hz``), SampleTimeFine, PacketCounter, StatusWord."""
+    ``rate_hz``), MagneticField (at ``rate_hz``), SampleTimeFine, PacketCounter, StatusWord;
+    with ``deltas`` also DeltaV and DeltaQ at the inertial rate."""
     inertial = inertial_rate_hz or rate_hz
-    return [
+    output = [
         OutputSetting(mtdata2.xdi("PacketCounter"), commands.RATE_MAX),
         OutputSetting(mtdata2.xdi("SampleTimeFine"), commands.RATE_MAX),
         OutputSetting(mtdata2.xdi("Acceleration", precision), inertial),
@@ -57,6 +61,12 @@ def default_output(
         OutputSetting(mtdata2.xdi("MagneticField", precision), rate_hz),
         OutputSetting(mtdata2.xdi("StatusWord"), commands.RATE_MAX),
     ]
+    if deltas:
+        output[4:4] = [
+            OutputSetting(mtdata2.xdi("DeltaV", precision), inertial),
+            OutputSetting(mtdata2.xdi("DeltaQ", precision), inertial),
+        ]
+    return output
 
 
 def packet_rate(settings: list[OutputSetting]) -> int:

@@ -149,7 +149,7 @@ class Acquisition:
         inertial = validate_rate(
             self.args.inertial_rate or rate, MAX_INERTIAL_HZ, "--inertial-rate"
         )
-        return emulator.default_output(rate, inertial, precision)
+        return emulator.default_output(rate, inertial, precision, deltas=self.args.deltas)
 
     def run_live(self, device: str) -> None:
         driver = MTDriver(
@@ -291,6 +291,7 @@ def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) 
         "--inertial-rate", type=int, default=None, help="acceleration/rate of turn Hz (<= 400)"
     )
     parser.add_argument("--precision", choices=sorted(PRECISIONS), default="float32")
+    parser.add_argument("--deltas", action="store_true", help="also DeltaV and DeltaQ")
     parser.add_argument("--baud", type=int, default=tables.DEFAULT_BAUD, help="serial baud rate")
     parser.add_argument("--no-baud-search", action="store_true", help="do not try other baud rates")
     parser.add_argument("--block", type=int, default=1, help="samples per published message")
