@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -164,9 +165,11 @@ class Acquisition:
         backoff = BACKOFF_MIN_S
         connections = 0
         bad_frames_before = 0
+        pending: list[Sample] = []
         while not stopping.is_set():
             try:
                 info = driver.start()
+                bad_frames_before = driver.parser.bad_frames
                 connections += 1
                 if connections > 1:
                     self.service.count("reconnects")
@@ -179,7 +182,6 @@ class Acquisition:
                     output=[str(s) for s in driver.output],
                 )  # fmt: skip
                 self.service.log.info("measuring device=%s url=%s", self.name, driver.url)
-                pending: list[Sample] = []
                 while not stopping.is_set():
                     frames = driver.read_data()
                     t_host = time.time()
@@ -196,6 +198,8 @@ class Acquisition:
                         self.service.count("bad_frames", bad - bad_frames_before)
                         bad_frames_before = bad
             except (serial.SerialException, OSError, ConnectionError, tables.MTDeviceError) as exc:
+                self._publish(pending)
+                pending = []
                 self.info["state"] = "disconnected"
                 self.service.count("disconnects")
                 self.service.log.warning(
@@ -205,6 +209,7 @@ class Acquisition:
                 bad_frames_before = 0
                 stopping.wait(backoff)
                 backoff = min(backoff * 2, BACKOFF_MAX_S)
+        self._publish(pending)
         driver.close()
 
     # replay ----------------------------------------------------------------------------
@@ -232,6 +237,7 @@ def _start_embedded_emulator(
     service: Service, args: argparse.Namespace
 ) -> tuple[str, threading.Thread]:
     directory = tempfile.mkdtemp(prefix="magstep-emulated-")
+    service.add_closer(lambda: shutil.rmtree(directory, ignore_errors=True))
     link = os.path.join(directory, "mti")
     device = emulator.EmulatedMTi(emulator.MotionSettings(scenario=args.scenario), baud=args.baud)
     pty = emulator.PtyLink(device, link)
