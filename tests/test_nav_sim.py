@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from common.ins.filter import NavParams, navigate
+from common.ins.filter import Navigator, NavParams, navigate
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import Disturbance, ImuModel, MagnetometerModel, simulate
 
@@ -73,3 +73,29 @@ def test_disturbance_near_the_path_is_rejected_not_followed(walk):
     assert err_open.max() > 4.0 * err_gated.max()
     assert open_gate.counters["mag_used"] > gated.counters["mag_used"]
     assert abs(err_gated[-1]) < 2.0
+
+
+def test_heading_set_by_a_later_stance_when_the_start_is_disturbed():
+    trajectory = walk_rectangle(20.0, 10.0, laps=1, rate_hz=100.0, initial_heading_deg=40.0)
+    at_start = Disturbance((0.0, 0.0, 0.0), strength_ut=30.0, radius_m=2.0, direction_enu=(1, 0, 0))
+    model = MagnetometerModel(noise_ut=0.3, disturbances=(at_start,), **FIELD)
+    data = simulate(trajectory, ImuModel.mti_g710(), model, seed=3)
+    track = navigate(data.t, data.acc, data.gyr, data.mag, NavParams(mag=True, **FIELD))
+    err = heading_error_deg(track, trajectory)
+    assert abs(err[0]) > 20.0  # untrusted at the start: heading 0 instead of 40°
+    assert track.info["heading_from_mag"]
+    far = np.linalg.norm(track.position[:, :2], axis=1) > 5.0
+    assert np.all(np.abs(err[far & track.stance]) < 2.0)
+
+
+def test_magnetometer_arriving_late_sets_the_heading():
+    trajectory = walk_rectangle(20.0, 10.0, laps=1, rate_hz=100.0, initial_heading_deg=-60.0)
+    data = simulate(trajectory, ImuModel.mti_g710(), MagnetometerModel(noise_ut=0.3, **FIELD))
+    mag = data.mag.copy()
+    mag[data.t < 15.0] = np.nan
+    nav = Navigator(NavParams(mag=True, **FIELD))
+    rows = nav.push(data.t, data.acc, data.gyr, mag)
+    err = heading_error_deg(rows, trajectory)
+    assert abs(err[100]) > 50.0
+    late = (rows.t > 20.0) & rows.stance
+    assert np.all(np.abs(err[late]) < 2.0)

@@ -70,7 +70,6 @@ class NavParams:
     mag_gate_chi2: float = 9.0
     mag_gate: bool = True
     mag_min_samples: int = 5
-    min_stance_samples: int = 1
 
     def with_(self, **changes) -> NavParams:
         """A copy with some fields changed."""
@@ -127,7 +126,6 @@ class NavParams:
         p[K.P_MAG_GATE_CHI2] = self.mag_gate_chi2
         p[K.P_MAG_GATE_ON] = float(self.mag_gate)
         p[K.P_MAG_MIN_SAMPLES] = self.mag_min_samples
-        p[K.P_MIN_STANCE_SAMPLES] = self.min_stance_samples
         return p
 
 

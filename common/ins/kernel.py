@@ -67,7 +67,6 @@ P_MAG_MIN_SAMPLES = 33
 P_AUTO_MAX = 34
 P_AUTO_MEMORY_S = 35
 P_AUTO_FACTOR = 36
-P_MIN_STANCE_SAMPLES = 37
 P_WINDOW_S = 38  # detector window in seconds, used when P_HALF_WINDOW < 0
 P_MAX_HALF_WINDOW = 39
 N_PARAMS = 40
@@ -383,7 +382,11 @@ def _mag_heading_update(prm, sf, si, P):
     """Heading update from the mean body-frame field over the stance just ended.
 
     Gates: |m| against the expected magnitude, inclination of R m against the expected one, and
-    the innovation against the filter's heading (χ² test with its variance). Returns 1 when used.
+    the innovation against the filter's heading (χ² test with its variance). While the heading
+    has not come from the magnetometer yet (no trusted field at the alignment, or none at all),
+    the first stance whose field passes the first two gates sets it instead: the attitude turns
+    about the vertical onto the field's azimuth (or, with no expected field given, that stance's
+    field becomes the reference). Returns 1 when the field was used.
     """
     n = sf[S_STANCE_MAG_N]
     if n < prm[P_MAG_MIN_SAMPLES]:
@@ -393,17 +396,44 @@ def _mag_heading_update(prm, sf, si, P):
     quat_to_matrix(sf[S_QUAT : S_QUAT + 4], R)
     h = R @ m
     norm = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+    horizontal = math.sqrt(h[0] * h[0] + h[1] * h[1])
+    dip = math.atan2(-h[2], horizontal)
+    azimuth = math.atan2(h[1], h[0])
     gate_on = prm[P_MAG_GATE_ON] > 0.0
+    initialising = si[I_HEADING_FROM_MAG] == 0
+    if initialising:
+        if prm[P_FIELD_UT] <= 0.0:
+            sf[S_FIELD_UT] = norm
+            sf[S_INCLINATION] = dip
+            sf[S_FIELD_AZIMUTH] = azimuth
+            si[I_HEADING_FROM_MAG] = 1
+            si[I_MAG_USED] += 1
+            return 1
+        sf[S_FIELD_UT] = prm[P_FIELD_UT]
+        sf[S_INCLINATION] = prm[P_INCLINATION]
+        sf[S_FIELD_AZIMUTH] = 0.5 * math.pi - prm[P_DECLINATION]
     if gate_on and abs(norm - sf[S_FIELD_UT]) > prm[P_MAG_NORM_TOL] * sf[S_FIELD_UT]:
         si[I_MAG_REJ_NORM] += 1
         return 0
-    horizontal = math.sqrt(h[0] * h[0] + h[1] * h[1])
-    dip = math.atan2(-h[2], horizontal)
     if gate_on and abs(dip - sf[S_INCLINATION]) > prm[P_MAG_DIP_TOL]:
         si[I_MAG_REJ_DIP] += 1
         return 0
-    residual = _wrap(sf[S_FIELD_AZIMUTH] - math.atan2(h[1], h[0]))
+    residual = _wrap(sf[S_FIELD_AZIMUTH] - azimuth)
     variance = prm[P_MAG_STD] ** 2
+    if initialising:
+        turn = np.empty(4)
+        q = sf[S_QUAT : S_QUAT + 4].copy()
+        out = np.empty(4)
+        rotation_vector_to_quat(0.0, 0.0, residual, turn)
+        quat_multiply(turn, q, out)
+        quat_normalize(out)
+        sf[S_QUAT : S_QUAT + 4] = out
+        P[8, :] = 0.0
+        P[:, 8] = 0.0
+        P[8, 8] = prm[P_INIT_YAW_STD] ** 2
+        si[I_HEADING_FROM_MAG] = 1
+        si[I_MAG_USED] += 1
+        return 1
     if gate_on and residual * residual > prm[P_MAG_GATE_CHI2] * (P[8, 8] + variance):
         si[I_MAG_REJ_HEADING] += 1
         return 0
@@ -516,6 +546,7 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
             fx = sf[S_ALIGN_ACC] / n
             fy = sf[S_ALIGN_ACC + 1] / n
             fz = sf[S_ALIGN_ACC + 2] / n
+            si[I_MOUNTING] = 1 if fz >= 0.0 else -1
             q = np.empty(4)
             euler_zyx_to_quat(
                 math.atan2(fy, fz), math.atan2(-fx, math.sqrt(fy * fy + fz * fz)), 0.0, q
