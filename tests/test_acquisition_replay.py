@@ -126,3 +126,20 @@ def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
     expected = np.array([i["Acceleration"] for i in inertial])
     assert np.array_equal(acc, expected)
     assert all(b.delta_q is not None and b.status is not None for b in received)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["acquire", "--device", "emulate", "--rate", "7"], "must divide 2000"),
+        (["acquire", "--device", "emulate", "--inertial-rate", "1000"], "at most 400"),
+        (["emulate", "--device-id", "xyz"], "invalid literal"),
+        (["emulate", "--device-id", "1FFFFFFFF"], "32 bits"),
+    ],
+)
+def test_bad_arguments_are_clear_errors(argv, message):
+    result = subprocess.run(
+        magstep_command(*argv), cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60,
+        check=False,
+    )  # fmt: skip
+    assert result.returncode == 2 and message in result.stderr

@@ -62,6 +62,8 @@ def format_message(described: dict[str, Any]) -> str:
             value += "]"
         elif isinstance(value, float):
             value = f"{value:.9g}"
+        elif isinstance(value, dict):
+            value = json.dumps(value, separators=(",", ":"))
         parts.append(f"{name}={value}")
     return " ".join(parts)
 
@@ -84,6 +86,8 @@ def _emulate(args: argparse.Namespace) -> int:
     log = logging.getLogger("magstep.emulator")
     try:
         device_id = int(args.device_id, 16)
+        if not 0 <= device_id <= 0xFFFFFFFF:
+            raise ValueError(f"--device-id {args.device_id} does not fit 32 bits")
         motion = emulator.MotionSettings(
             scenario=args.scenario, seed=args.seed, noise=not args.no_noise
         )

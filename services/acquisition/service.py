@@ -94,7 +94,9 @@ class Acquisition:
         self._publishers: dict[str, object] = {}
         self.info: dict[str, object] = {"source": args.device}
         service.add_details(lambda: dict(self.info))
-        self._assembler_counts = {"lost_samples": 0, "duplicates": 0, "resets": 0}
+        self._assembler_counts = dict.fromkeys(
+            ("lost_samples", "duplicates", "resets", "unknown_items", "malformed_items"), 0
+        )
 
     def _ensure_publishers(self) -> None:
         if not self._publishers and self.name is not None:
@@ -135,9 +137,10 @@ class Acquisition:
                 self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
         self.service.count("samples", len(samples))
 
-    def _count_assembler(self, assembler: SampleAssembler) -> None:
+    def _count_assembler(self, assembler: SampleAssembler, decoder: MTData2Decoder) -> None:
         for counter in self._assembler_counts:
-            value = getattr(assembler, counter)
+            source = decoder if counter.endswith("_items") else assembler
+            value = getattr(source, counter)
             delta = value - self._assembler_counts[counter]
             if delta:
                 self.service.count(counter, delta)
@@ -192,7 +195,7 @@ class Acquisition:
                     if pending and (len(pending) >= self.args.block or not frames):
                         self._publish(pending)
                         pending = []
-                    self._count_assembler(assembler)
+                    self._count_assembler(assembler, decoder)
                     bad = driver.parser.bad_frames
                     if bad != bad_frames_before:
                         self.service.count("bad_frames", bad - bad_frames_before)
@@ -225,10 +228,11 @@ class Acquisition:
             self.service.log.warning("no_subscriber waited_s=%.1f", self.args.wait_subscriber)
         self.info.update(state="replaying", file=path)
         assembler = getattr(source, "assembler", None)
+        decoder = getattr(source, "decoder", None)
         for samples in source.batches(self.service.stopping.is_set):
             self._publish(samples)
             if assembler is not None:
-                self._count_assembler(assembler)
+                self._count_assembler(assembler, decoder)
         self.info["state"] = "finished"
         self.service.log.info("replay_finished file=%s samples=%s", path, self.service.counters())
 
