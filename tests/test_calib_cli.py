@@ -165,3 +165,42 @@ def test_bad_arguments(tmp_path, full_set):
     binary.write_bytes(b"\x00\x01\x02\xff\xfe" * 10)
     garbage = run_fit(str(binary))
     assert garbage.returncode == 2
+
+
+def write_recording(tmp_path, data, device="rec1", with_imu=True):
+    from common import keys, messages
+    from services.recorder.mcapio import RecordingWriter
+    from services.recorder.schemas import schema_for
+
+    out = tmp_path / "rec"
+    with RecordingWriter(out) as writer:
+        for start in range(0, len(data.mag), 100):
+            rows = slice(start, start + 100)
+            n = len(data.mag[rows])
+            counter = np.arange(start, start + n, dtype=np.int64)
+            t = counter * 0.01
+            mag = messages.MagBlock(device, t, counter, t + 1e9, data.mag[rows], "uT")
+            writer.write(keys.mag_raw("magstep", device), schema_for("mag"),
+                         messages.encode(mag), int(t[0] * 1e9), int(t[0] * 1e9))  # fmt: skip
+            if with_imu:
+                imu = messages.ImuBlock(
+                    device, t, counter, t + 1e9, data.acc[rows], np.zeros((n, 3))
+                )
+                writer.write(keys.imu("magstep", device), schema_for("imu"),
+                             messages.encode(imu), int(t[0] * 1e9), int(t[0] * 1e9))  # fmt: skip
+    (path,) = out.glob("*.mcap")
+    return path
+
+
+def test_fit_a_recording_with_accelerometer(tmp_path):
+    rng = np.random.default_rng(23)
+    b, f = syn.random_distortion(rng)
+    data = syn.synthetic_set(syn.tilted_rotations(rng, 3000, 40.0), rng, b, f)
+    path = write_recording(tmp_path, data)
+    result = run_fit(str(path), "--field-ut", "50", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["method"] == "accel" and out["source"].startswith("mcap:")
+    assert np.linalg.norm(np.array(out["hard_iron"]) - b) < 0.5
+    wrong = run_fit(str(path), "--dev", "nobody")
+    assert wrong.returncode == 2 and "no mag/raw of device 'nobody'" in wrong.stderr

@@ -227,8 +227,10 @@ def test_sessions_store_serve_apply_and_survive_sigkill(tmp_path, router_endpoin
 def test_bad_session_requests(tmp_path, router_endpoint):
     service = start_magstep(
         "calib", "serve", "--store", str(tmp_path / "c.sqlite"), "--connect", router_endpoint,
-        "--listen", f"tcp/127.0.0.1:{free_port()}", log_path=tmp_path / "serve.log",
+        "--listen", f"tcp/127.0.0.1:{free_port()}", "--instance", "bad",
+        log_path=tmp_path / "serve.log",
     )  # fmt: skip
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
     try:
         assert wait_until(
             lambda: calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
@@ -241,6 +243,21 @@ def test_bad_session_requests(tmp_path, router_endpoint):
         bad_file.write_text('[{"hard_iron": [1]}]')
         refused = calib(router_endpoint, "import", str(bad_file), "--dev", DEV)
         assert refused.returncode != 0 and "entry 0" in refused.stderr
+        # malformed payloads on the data keys are counted and skipped
+        raw = bus.declare_publisher(session, keys.mag_raw("magstep", DEV))
+        raw.put(b"\x00not msgpack")
+        raw.put(messages.encode(messages.Status("x", "y", "h", 1, 0.0, 0.0, {})))
+        bus.declare_publisher(session, keys.imu("magstep", DEV)).put(b"\xc1")
+
+        def rejected():
+            for reply in session.get(keys.status("magstep", "calibration", "bad"), timeout=5.0):
+                if reply.ok is not None:
+                    status = messages.decode(reply.ok.payload.to_bytes(), "status")
+                    return status.counters.get("rejected", 0) >= 3
+            return False
+
+        assert wait_until(rejected, 30, 0.5)
         assert calib(router_endpoint, "status", "--dev", DEV).returncode == 0  # still serving
     finally:
         stop_process(service)
+        session.close()
