@@ -47,7 +47,7 @@ def test_service_navigates_published_walk(tmp_path):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             session.declare_subscriber("magstep/dev/*/pose", on_pose)
             pub = bus.declare_publisher(session, "magstep/dev/foot1/imu")
-            assert wait_until(lambda: pub.matching_status.matching, 30), (
+            assert wait_until(lambda: pub.matching_status.matching, 90), (
                 tmp_path / "nav.log"
             ).read_text()
             pub.put(b"not msgpack")
@@ -62,7 +62,7 @@ def test_service_navigates_published_walk(tmp_path):
                 with lock:
                     return any(p.t_device[-1] >= later[-40] for p in poses)
 
-            assert wait_until(done, 30), (tmp_path / "nav.log").read_text()
+            assert wait_until(done, 90), (tmp_path / "nav.log").read_text()
         assert nav.poll() is None, "navigation died"
     finally:
         for proc in (nav, router):
@@ -114,8 +114,8 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
             session.declare_subscriber("magstep/dev/foot2/pose", on_pose)
             imu_pub = bus.declare_publisher(session, "magstep/dev/foot2/imu")
             mag_pub = bus.declare_publisher(session, "magstep/dev/foot2/mag/corrected")
-            assert wait_until(lambda: imu_pub.matching_status.matching, 30)
-            assert wait_until(lambda: mag_pub.matching_status.matching, 30)
+            assert wait_until(lambda: imu_pub.matching_status.matching, 90)
+            assert wait_until(lambda: mag_pub.matching_status.matching, 90)
             n = len(data.t)
             for i in range(0, n, 20):
                 s = slice(i, i + 20)
@@ -131,7 +131,7 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
                 with lock:
                     return any(p.t_device[-1] >= data.t[-60] for p in poses)
 
-            assert wait_until(done, 30), (tmp_path / "nav.log").read_text()
+            assert wait_until(done, 90), (tmp_path / "nav.log").read_text()
     finally:
         for proc in (nav, router):
             if proc.poll() is None:

@@ -213,6 +213,9 @@ class NavigationService:
 
     def run(self) -> int:
         ns = self.service.namespace
+        warm = Navigator(self.params)
+        warm.push_rows(0.0, [0.0, 0.0, 9.8], [0.0, 0.0, 0.0])
+        warm.finish_rows()
         with self.service:
             self.service.add_details(self.details)
             self.service.subscribe(keys.all_devices(ns, "imu"), self.on_imu, kind="imu")
