@@ -133,6 +133,8 @@ def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
     [
         (["acquire", "--device", "emulate", "--rate", "7"], "must divide 2000"),
         (["acquire", "--device", "emulate", "--inertial-rate", "1000"], "at most 400"),
+        (["acquire", "--device", "emulate", "--output", "Foo@100"], "unknown data identifier"),
+        (["acquire", "--device", "emulate", "--output", "Acceleration@3"], "must divide 2000"),
         (["emulate", "--device-id", "xyz"], "invalid literal"),
         (["emulate", "--device-id", "1FFFFFFFF"], "32 bits"),
     ],

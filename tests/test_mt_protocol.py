@@ -375,3 +375,25 @@ def test_command_payloads_round_trip():
     assert commands.decode_product_code(b"MTi-G-710-2A8G4 \x00") == "MTi-G-710-2A8G4"
     assert tables.ack_of(tables.mid("GoToConfig")) == tables.mid("GoToConfigAck")
     assert tables.mid("SetOutputConfiguration") == 0xC0
+
+
+def test_output_spec_parsing():
+    settings = commands.parse_output_spec(
+        "Acceleration|Fp1632@400, Quaternion|Float64|NED@100 Hz,StatusWord@max"
+    )
+    assert [str(s) for s in settings] == [
+        "Acceleration|Fp1632|ENU@400 Hz",
+        "Quaternion|Float64|NED@100 Hz",
+        "StatusWord@Max",
+    ]
+    assert commands.parse_output_spec(",".join(str(s) for s in settings)) == settings
+    for bad, message in [
+        ("Accel@100", "unknown data identifier"),
+        ("Acceleration|Fp99@100", "neither a precision"),
+        ("Acceleration", "needs a rate"),
+        ("Acceleration@fast", "not a whole number"),
+        ("Acceleration@0", "out of range"),
+        ("", "empty"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            commands.parse_output_spec(bad)

@@ -12,6 +12,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any
 
+from common.mt import mtdata2
 from common.mt.frame import Frame, encode_frame
 from common.mt.mtdata2 import MTData2Decoder, describe
 from common.mt.tables import BAUD_CODES, BAUD_RATES, MESSAGE_NAMES, decode_error, mid
@@ -35,6 +36,47 @@ class OutputSetting:
     def __str__(self) -> str:
         rate = "Max" if self.rate_hz in (RATE_MAX, 0) else f"{self.rate_hz} Hz"
         return f"{describe(self.identifier)}@{rate}"
+
+
+def parse_output_spec(text: str) -> list[OutputSetting]:
+    """Output configuration from ``NAME[|PRECISION][|COORDINATES]@RATE`` entries separated by
+    commas (``Acceleration|Fp1632@400,Quaternion|Float64|NED@100,StatusWord@max``), the form
+    :class:`OutputSetting` prints. RATE is in Hz, or ``max`` for every packet."""
+    precisions = {name.lower(): code for code, name in mtdata2.PRECISIONS.items()}
+    frames = {name.lower(): code for code, name in mtdata2.COORDINATES.items()}
+    settings = []
+    for entry in (e.strip() for e in text.split(",")):
+        if not entry:
+            continue
+        head, at, rate_text = entry.partition("@")
+        parts = [p.strip() for p in head.split("|")]
+        spec = mtdata2.SPEC_BY_NAME.get(parts[0])
+        if spec is None:
+            raise ValueError(f"unknown data identifier {parts[0]!r} in {entry!r}")
+        precision, coordinates = mtdata2.FLOAT32, mtdata2.ENU
+        for part in parts[1:]:
+            if part.lower() in precisions:
+                precision = precisions[part.lower()]
+            elif part.lower() in frames:
+                coordinates = frames[part.lower()]
+            else:
+                raise ValueError(f"{part!r} in {entry!r} is neither a precision nor a frame")
+        rate_text = rate_text.strip().removesuffix("Hz").strip()
+        if not at or not rate_text:
+            raise ValueError(f"{entry!r} needs a rate: NAME@HZ or NAME@max")
+        if rate_text.lower() == "max":
+            rate = RATE_MAX
+        else:
+            try:
+                rate = int(rate_text)
+            except ValueError:
+                raise ValueError(f"rate {rate_text!r} in {entry!r} is not a whole number") from None
+            if not 1 <= rate < RATE_MAX:
+                raise ValueError(f"rate {rate} in {entry!r} is out of range")
+        settings.append(OutputSetting(mtdata2.xdi(spec.name, precision, coordinates), rate))
+    if not settings:
+        raise ValueError("empty output configuration")
+    return settings
 
 
 def encode_output_configuration(settings: list[OutputSetting]) -> bytes:

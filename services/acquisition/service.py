@@ -20,7 +20,7 @@ import numpy as np
 import serial
 
 from common import keys, messages
-from common.mt import mtdata2, tables
+from common.mt import commands, mtdata2, tables
 from common.mt.mtdata2 import MTData2Decoder
 from common.mt.samples import Sample, SampleAssembler
 from services.acquisition import emulator
@@ -148,6 +148,18 @@ class Acquisition:
 
     # live ------------------------------------------------------------------------------
     def output_configuration(self) -> list:
+        """The output configuration asked for: ``--output``, else the defaults with ``--rate``,
+        ``--inertial-rate``, ``--precision`` and ``--deltas``."""
+        if self.args.output:
+            settings = commands.parse_output_spec(self.args.output)
+            names = [mtdata2.SPEC_BY_TYPE[s.identifier & mtdata2.TYPE_MASK].name for s in settings]
+            for required in ("SampleTimeFine", "PacketCounter"):
+                if required not in names:
+                    settings.insert(0, commands.OutputSetting(mtdata2.xdi(required), 0xFFFF))
+            for setting in settings:
+                if setting.rate_hz != commands.RATE_MAX:
+                    validate_rate(setting.rate_hz, MAX_INERTIAL_HZ, str(setting))
+            return settings
         precision = PRECISIONS[self.args.precision]
         rate = validate_rate(self.args.rate, MAX_MAG_HZ, "--rate")
         inertial = validate_rate(
@@ -302,6 +314,11 @@ def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) 
     )
     parser.add_argument("--precision", choices=sorted(PRECISIONS), default="float32")
     parser.add_argument("--deltas", action="store_true", help="also DeltaV and DeltaQ")
+    parser.add_argument(
+        "--output", default=None, metavar="SPEC",
+        help="output configuration instead of the defaults: NAME[|PRECISION][|FRAME]@HZ|max, "
+        "comma separated (e.g. 'Acceleration|Fp1632@400,RateOfTurn@400,MagneticField@100')",
+    )  # fmt: skip
     parser.add_argument("--baud", type=int, default=tables.DEFAULT_BAUD, help="serial baud rate")
     parser.add_argument("--no-baud-search", action="store_true", help="do not try other baud rates")
     parser.add_argument("--block", type=int, default=1, help="samples per published message")
