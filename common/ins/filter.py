@@ -26,8 +26,19 @@ MAX_WINDOW = 65
 class NavParams:
     """Filter, detector and gate parameters; the defaults serve every recording.
 
-    Noise densities are continuous-time (per √Hz), so they hold at any sample rate. The stance
-    detector's noise standard deviations set the scale of its statistic (Skog et al. 2010, eq. 8).
+    Noise densities are continuous-time (per √Hz), so they hold at any sample rate: acc_noise
+    (m/s²/√Hz) and gyro_noise (rad/s/√Hz) are inflated over the sensors' own to cover the foot's
+    unmodelled motion. Gravity: gravity_m_s2, else normal gravity at latitude_deg/height_m.
+    Stance: detector "shoe" (GLRT, Skog et al. 2010, with detector_acc_std/detector_gyro_std
+    setting the scale of its statistic), "angular_rate" (energy of the rate) or "moving_variance"
+    (of the specific force), over window samples (odd) or, when window is 0, window_s seconds at
+    the sample interval measured from the first samples. Threshold: fixed `threshold`, or with
+    auto_threshold the gait-adaptive one, auto_factor × the quietest statistic of the last gait
+    cycle (memory auto_memory_s), never below `threshold` nor above auto_max. Updates at stance:
+    ZUPT (zupt_std_m_s), zero angular rate when `zaru` (off by default: a foot still turns a
+    little in stance, which biases the gyro estimate), and with `mag` one heading update per
+    stance from the field's mean, gated against field_ut (None: learnt at the alignment),
+    inclination_deg and the filter's own heading (χ² mag_gate_chi2).
     """
 
     gravity_m_s2: float | None = None

@@ -9,7 +9,9 @@ Error state (15): δp (0:3), δv (3:6), δθ (6:9, attitude error in ENU: R_true
 δb_a (9:12), δb_g (12:15). Continuous model (Solà 2017, §5.3.3 with global angular error):
 δṗ = δv, δv̇ = −[R f]× δθ − R δb_a + w_a, δθ̇ = −R δb_g + w_g, δḃ = w_b.
 The sample on which stance is decided is delayed by `half window` samples, so that the stance
-detector (Skog et al. 2010) sees a window centred on it.
+detector (Skog et al. 2010) sees a window centred on it. Updates at stance: ZUPT (H selects δv),
+zero angular rate (H selects δb_g, residual ω_measured − b_g), and at the end of each stance a
+magnetometer heading update (H selects δθ_z, residual = expected field azimuth − azimuth of R m).
 """
 
 from __future__ import annotations
