@@ -383,3 +383,24 @@ def test_simulator_tilted_rotation_with_accelerometer(seed):
     assert with_acc.method == "accel"
     assert hard_iron_error(with_acc, b) <= 0.5
     assert hard_iron_error(paper, b) > 1.0
+
+
+def test_auto_without_accelerometer_on_partial_rotations_keeps_the_constrained_fit():
+    rng = np.random.default_rng(18)
+    b, f = syn.random_distortion(rng)
+    data = syn.synthetic_set(syn.tilted_rotations(rng, 3000, 40.0), rng, b, f)
+    auto = calibrate(data.mag, field=given_field(B), method="auto")
+    paper = calibrate(data.mag, field=given_field(B), method="paper")
+    assert auto.method == "paper"
+    np.testing.assert_allclose(auto.hard_iron, paper.hard_iron)
+    assert any("accelerometer" in note for note in auto.notes)
+
+
+def test_quality_is_strict_json():
+    import json
+
+    rng = np.random.default_rng(19)
+    cal = calibrate(unit_vectors(rng, 300) * 40, field=given_field(40))
+    cal.quality["condition_number"] = float("inf")
+    text = json.dumps(cal.as_dict(), allow_nan=False)
+    assert json.loads(text)["quality"]["condition_number"] is None

@@ -37,6 +37,19 @@ PARTIAL_COVERAGE = 0.6
 AUTO_OUTLIER_FRACTION = 0.01
 
 
+def json_ready(value):
+    """Numbers, lists and maps with NaN and infinities replaced by None (strict JSON, msgpack)."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 @dataclass
 class Calibration:
     """Hard iron b and correction matrix S: corrected = S (m − b), in `field.unit`."""
@@ -62,7 +75,7 @@ class Calibration:
             "field": float(self.field.magnitude),
             "unit": self.field.unit,
             "method": self.method,
-            "quality": self.quality,
+            "quality": json_ready(self.quality),
             "misalignment": [[float(v) for v in row] for row in self.misalignment],
             "field_source": self.field.source,
             "inclination_deg": self.field.inclination_deg,
@@ -139,6 +152,15 @@ def paper_fit(samples: np.ndarray, k_search: bool = True) -> Quadric:
     return candidates[int(np.argmin(rms))]
 
 
+def _sphere_quadric(sphere: Ellipsoid) -> Quadric:
+    """The quadric ‖m − c‖² − r² = 0 of a sphere fit, normalised to 4J − I² = 1."""
+    alpha = 1.0 / np.sqrt(3.0)
+    c = sphere.centre
+    radius_sq = 1.0 / sphere.shape[0, 0]
+    coefficients = alpha * np.array([1, 1, 1, 0, 0, 0, *(-c), c @ c - radius_sq])
+    return Quadric(coefficients, float("nan"), K_PAPER, 0)
+
+
 def _mag_only(samples: np.ndarray, method: str, seed: int) -> _MagOnly:
     everyone = np.ones(len(samples), dtype=bool)
     if method != "robust":
@@ -189,7 +211,13 @@ def calibrate(
     if method == "accel" and acc is None:
         raise ValueError("method accel needs accelerometer samples (columns ax, ay, az)")
     notes: list[str] = []
-    base = _mag_only(mag, method, seed)
+    try:
+        base = _mag_only(mag, method, seed)
+    except NotAnEllipsoid:
+        if acc is None or method not in ("accel", "auto"):
+            raise
+        sphere = sphere_fit(mag)
+        base = _MagOnly(sphere, _sphere_quadric(sphere), np.ones(len(mag), dtype=bool), "sphere")
     if field is None:
         field = normalised_field(base.ellipsoid.mean_radius)
         notes.append(
@@ -202,14 +230,18 @@ def calibrate(
     misalignment = np.eye(3)
     used = base.stage
     details: dict = {"k": base.quadric.k, "algebraic_distance": base.quadric.algebraic_distance}
-    if method in ("ml", "auto", "accel"):
+    partial = coverage((mag - hard_iron) @ soft_iron.T) < PARTIAL_COVERAGE
+    use_accel = acc is not None and (method == "accel" or (method == "auto" and partial))
+    if method == "ml" or (method == "auto" and not partial) or use_accel:
         refined = refine_maximum_likelihood(mag[base.inliers], magnitude, hard_iron, soft_iron)
         hard_iron, soft_iron = refined.hard_iron, refined.soft_iron
         used = f"{used}+ml"
         details["ml_iterations"] = refined.iterations
-    partial = coverage((mag - hard_iron) @ soft_iron.T) < PARTIAL_COVERAGE
-    if acc is not None and (method == "accel" or (method == "auto" and partial)):
-        starts = [(hard_iron, soft_iron)]
+    if use_accel:
+        starts = [
+            (hard_iron, soft_iron),
+            (base.ellipsoid.centre, base.ellipsoid.soft_iron(magnitude)),
+        ]
         try:
             sphere = sphere_fit(mag)
             starts.append((sphere.centre, sphere.soft_iron(magnitude)))
@@ -222,10 +254,11 @@ def calibrate(
         details["gravity_dot"] = inertial.dot
         details["gravity_dot_rms"] = inertial.dot_rms
         details["accel_iterations"] = inertial.iterations
-    elif acc is None and partial:
+    elif partial:
         notes.append(
             "orientations cover only part of the sphere: a magnetometer-only fit is poorly "
             "determined; give accelerometer columns (ax, ay, az) for the partial-rotation method"
+            + ("" if method != "auto" else "; auto kept the constrained fit without refinement")
         )
     corrected = (mag - hard_iron) @ soft_iron.T
     symmetric = soft_iron if used != "accel" else inertial.soft_iron
