@@ -404,3 +404,20 @@ def test_quality_is_strict_json():
     cal.quality["condition_number"] = float("inf")
     text = json.dumps(cal.as_dict(), allow_nan=False)
     assert json.loads(text)["quality"]["condition_number"] is None
+
+
+def test_quality_figures_by_hand():
+    from common.calibration.quality import quality_report
+
+    # four readings of magnitude 48, 52, 50, 60 against B = 50: errors -2, 2, 0, 10
+    directions = np.eye(3)[[0, 1, 2, 0]]
+    corrected = directions * np.array([48.0, 52.0, 50.0, 60.0])[:, None]
+    raw = corrected + 1.0
+    q = quality_report(raw, corrected, 50.0, "paper", 1.25)
+    assert q["residual_rms"] == pytest.approx(np.sqrt((4 + 4 + 0 + 100) / 4))
+    assert q["residual_rms_percent"] == pytest.approx(100 * np.sqrt(27) / 50)
+    magnitudes = np.array([48.0, 52.0, 50.0, 60.0])
+    assert q["magnitude_spread_percent"] == pytest.approx(100 * magnitudes.std() / 52.5)
+    assert q["outlier_fraction"] == pytest.approx(0.25)  # only the 10 µT one is over 10 %
+    assert q["coverage"] == pytest.approx(0.03)  # three directions, three bins
+    assert q["sample_count"] == 4 and q["axis_ratio"] == 1.25 and q["method"] == "paper"

@@ -274,6 +274,8 @@ def calibrate(
         static=static_mask(acc) if acc is not None else None,
     )
     quality.update(details)
+    if acc is not None and field.inclination_deg is not None:
+        quality["gravity_angle_expected_deg"] = 90.0 + field.inclination_deg
     quality["inlier_count"] = int(base.inliers.sum())
     check_fit(quality, base.quadric.is_ellipsoid() and eigenvalues[0] > 0)
     return Calibration(

@@ -117,9 +117,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     fit.add_argument("--json", action="store_true", help="print one JSON object")
     fit.set_defaults(func=_fit)
 
-    try:
-        from services.calibration import commands as online
-    except ImportError:  # the service commands need the bus packages
-        log.debug("calibration service commands unavailable", exc_info=True)
-    else:
-        online.register(sub, reports)
+    from services.calibration import commands, report
+
+    commands.register(sub)
+    report.register(reports)

@@ -57,14 +57,18 @@ def _selector(key: str, params: dict[str, Any]) -> str:
     return f"{key}?{text}" if text else key
 
 
-def session_query(args, device: str, action: str, extra: dict | None = None, payload=None) -> dict:
-    """One JSON answer of the session queryable."""
+def session_query(
+    args, device: str, action: str, extra: dict | None = None, payload=None, session=None
+) -> dict:
+    """One JSON answer of the session queryable (on `session`, or a new one)."""
     from common import keys
 
     key = keys.calibration_session(args.namespace, device)
-    with _session(args) as session:
-        (answer,) = _get(session, _selector(key, {"action": action, **(extra or {})}), payload)[:1]
-    return json.loads(answer)
+    selector = _selector(key, {"action": action, **(extra or {})})
+    if session is not None:
+        return json.loads(_get(session, selector, payload)[0])
+    with _session(args) as own:
+        return json.loads(_get(own, selector, payload)[0])
 
 
 def calibration_query(args, device: str, params: dict[str, Any]) -> list:
@@ -148,16 +152,17 @@ def _start(args: argparse.Namespace) -> int:
 
 def _status(args: argparse.Namespace) -> int:
     try:
-        while True:
-            answer = session_query(args, args.dev, "status")
-            if args.json:
-                print(json.dumps(answer), flush=True)
-            else:
-                print(_describe_status(answer), flush=True)
-            if not args.watch or answer["state"] != "collecting":
-                return 0
-            time.sleep(args.interval)
-    except QueryFailed as exc:
+        with _session(args) as session:
+            while True:
+                answer = session_query(args, args.dev, "status", session=session)
+                if args.json:
+                    print(json.dumps(answer), flush=True)
+                else:
+                    print(_describe_status(answer), flush=True)
+                if not args.watch or answer["state"] != "collecting":
+                    return 0
+                time.sleep(args.interval)
+    except (QueryFailed, ValueError) as exc:
         return _fail("status", exc)
     except KeyboardInterrupt:
         return 0
@@ -252,8 +257,8 @@ def _import(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction, reports: argparse._SubParsersAction) -> None:
-    """Add the service and client actions under `magstep calib` and `magstep report calib`."""
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the service and client actions under `magstep calib`."""
     from common import bus
     from common.calibration.calibrate import METHODS
     from services.calibration.cli import add_field_arguments
@@ -297,7 +302,3 @@ def register(sub: argparse._SubParsersAction, reports: argparse._SubParsersActio
     imp.add_argument("file", help="JSON list of fits (as written by export)")
     imp.add_argument("--store", help="write this store file instead of asking the service")
     imp.add_argument("--activate", action="store_true", help="activate the imported fit")
-
-    from services.calibration import report
-
-    report.register(reports)
