@@ -397,3 +397,17 @@ def test_output_spec_parsing():
     ]:
         with pytest.raises(ValueError, match=message):
             commands.parse_output_spec(bad)
+
+
+def test_compiled_layouts_tell_apart_payloads_of_equal_length():
+    decoder = MTData2Decoder()
+    a = encode_mtdata2([(0x1020, 1), (mtdata2.xdi("Acceleration"), (1.0, 2.0, 3.0))])
+    b = encode_mtdata2([(0x1020, 2), (mtdata2.xdi("RateOfTurn"), (4.0, 5.0, 6.0))])
+    c = encode_mtdata2([(0x1020, 3), (mtdata2.xdi("Acceleration", mtdata2.FP1220), (1.5, 0, 0))])
+    d = encode_mtdata2([(0x1060, 4), (mtdata2.xdi("Acceleration"), (7.0, 8.0, 9.0))])
+    assert len(a) == len(b) == len(c)
+    for _ in range(3):
+        assert decoder.decode(a) == {"PacketCounter": 1, "Acceleration": (1.0, 2.0, 3.0)}
+        assert decoder.decode(b) == {"PacketCounter": 2, "RateOfTurn": (4.0, 5.0, 6.0)}
+        assert decoder.decode(c) == {"PacketCounter": 3, "Acceleration": (1.5, 0.0, 0.0)}
+        assert decoder.decode(d) == {"SampleTimeFine": 4, "Acceleration": (7.0, 8.0, 9.0)}

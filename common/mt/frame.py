@@ -9,6 +9,7 @@ checksum. Every byte after the preamble, checksum included, sums to 0 modulo 256
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 PREAMBLE = 0xFA
 BUS_MASTER = 0xFF
@@ -17,8 +18,7 @@ MAX_PAYLOAD = 4096
 """Longest payload the parser accepts; a longer announced length is treated as a damaged header."""
 
 
-@dataclass(frozen=True, slots=True)
-class Frame:
+class Frame(NamedTuple):
     """One message with a valid checksum; ``offset`` is the stream position of its preamble."""
 
     mid: int
@@ -171,7 +171,26 @@ class FrameParser:
             if start > pos:
                 self._skip(pos, start)
                 pos = start
-            status, header, end = self._probe(buf, start, n)
+            if (
+                n - start >= 6
+                and buf[start + 1] == BUS_MASTER
+                and buf[start + 3] != EXTENDED_LENGTH
+            ):
+                header = 4
+                end = start + 5 + buf[start + 3]
+                if end > n:
+                    break
+                if sum(buf[start + 1 : end]) & 0xFF:
+                    status = _BAD_CHECKSUM
+                elif buf[start + 2] == MTDATA2_MID:
+                    item, stop = start + 4, end - 1
+                    while item + 3 <= stop:
+                        item += 3 + buf[item + 2]
+                    status = _VALID if item == stop else _BAD_STRUCTURE
+                else:
+                    status = _VALID
+            else:
+                status, header, end = self._probe(buf, start, n)
             if status == _INCOMPLETE:
                 break
             if status == _NOT_A_FRAME:
@@ -183,7 +202,11 @@ class FrameParser:
                 self.skipped_bytes += 1
                 pos = start + 1
                 continue
-            nested = self._nested(buf, start, end, n, final)
+            nested = (
+                _NOT_A_FRAME
+                if buf.find(PREAMBLE, start + 1, end) < 0
+                else self._nested(buf, start, end, n, final)
+            )
             if nested == _INCOMPLETE:
                 break
             if nested == _VALID:

@@ -220,20 +220,64 @@ def _fp1632_values(flat: tuple, a: int, b: int) -> tuple[float, ...]:
 
 
 class _Layout:
-    """A compiled item sequence: one struct for the whole payload, checked by its item headers."""
+    """A compiled item sequence: one struct for the whole payload, checked by its item headers.
 
-    __slots__ = ("headers", "struct", "plan")
+    ``fast(payload)`` is generated Python (one header comparison per item, one struct call, one
+    dict display) returning the decoded dict, or None when the payload has another layout.
+    """
+
+    __slots__ = ("headers", "struct", "plan", "fast")
 
     def __init__(self, headers: list[tuple[int, bytes]], fmt: str, plan: list[tuple]) -> None:
         self.headers = headers
         self.struct = struct.Struct(">" + fmt)
         self.plan = plan
+        self.fast = self._generate() if headers else None
 
-    def matches(self, payload: bytes) -> bool:
-        for pos, header in self.headers:
-            if payload[pos : pos + 3] != header:
-                return False
-        return True
+    def _generate(self):
+        """The fast decoder: a struct that also reads every item header as (H, B), checked
+        against this layout's identifiers and sizes before the values are used. Headers and
+        plan entries correspond one to one (layouts with skipped items are not compiled)."""
+        checked = struct.Struct(">" + self.struct.format[1:].replace("3x", "HB"))
+        namespace: dict[str, Any] = {"unpack": checked.unpack_from, "zip": zip}
+        checks = []
+        plan = []
+        for k, ((_pos, header), (name, a, b, mode, fields)) in enumerate(
+            zip(self.headers, self.plan, strict=True)
+        ):
+            identifier, size = struct.unpack(">HB", header)
+            at = a + 2 * k
+            checks.append(f"f[{at}] != {identifier} or f[{at + 1}] != {size}")
+            plan.append((name, at + 2, b + 2 * k + 2, mode, fields))
+        values = []
+        for k, (name, a, b, mode, fields) in enumerate(plan):
+            namespace[f"n{k}"] = name
+            namespace[f"fields{k}"] = fields
+            if mode == _M_TUPLE:
+                value = f"f[{a}:{b}]"
+            elif mode == _M_SCALAR:
+                value = f"f[{a}]"
+            elif mode == _M_FIELDS:
+                value = f"dict(zip(fields{k}, f[{a}:{b}]))"
+            elif mode == _M_FP1220:
+                value = "(" + "".join(f"f[{i}] / {_FP1220_SCALE!r}, " for i in range(a, b)) + ")"
+            elif mode == _M_FP1220_1:
+                value = f"f[{a}] / {_FP1220_SCALE!r}"
+            elif mode == _M_FP1632:
+                parts = (f"f[{i + 1}] + f[{i}] / {_FP1632_SCALE!r}, " for i in range(a, b, 2))
+                value = "(" + "".join(parts) + ")"
+            else:
+                value = f"f[{a + 1}] + f[{a}] / {_FP1632_SCALE!r}"
+            values.append(f"n{k}: {value}")
+        source = (
+            "def fast(payload):\n"
+            "    f = unpack(payload)\n"
+            f"    if {' or '.join(checks)}:\n"
+            "        return None\n"
+            f"    return {{{', '.join(values)}}}\n"
+        )
+        exec(source, namespace)  # noqa: S102 (generated from the identifier table only)
+        return namespace["fast"]
 
     def decode(self, payload: bytes) -> dict[str, Any]:
         flat = self.struct.unpack_from(payload)
@@ -287,8 +331,9 @@ class MTData2Decoder:
         layouts = self._layouts.get(len(payload))
         if layouts is not None:
             for layout in layouts:
-                if layout.matches(payload):
-                    return layout.decode(payload)
+                out = layout.fast(payload)
+                if out is not None:
+                    return out
         return {item.name: item.value for item in self.items(payload, compile_layout=True)}
 
     def items(self, payload: bytes, compile_layout: bool = False) -> list[DataItem]:
@@ -343,7 +388,7 @@ class MTData2Decoder:
             layout = _Layout([], fmt, [(spec.name, 0, count, mode, spec.fields)])
             items.append(DataItem(identifier, spec.name, layout.decode(data)[spec.name]))
             pos = stop
-        if cacheable and len(self._layouts) < 256:
+        if cacheable and headers and len(self._layouts) < 256:
             self._layouts.setdefault(n, []).append(_Layout(headers, "".join(fmt_parts), plan))
         return items
 
