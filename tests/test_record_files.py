@@ -101,19 +101,27 @@ def test_channels_schemas_times_and_summary(tmp_path):
 
 def test_size_bound_closes_chunks_that_a_reader_sees_before_close(tmp_path):
     payload = imu_payload(0)
+    record = len(payload) + mcapio.MESSAGE_RECORD_OVERHEAD
     writer = mcapio.RecordingWriter(tmp_path, chunk_bytes=4096, chunk_seconds=3600)
-    per_chunk = -(-4096 // (len(payload) + mcapio.MESSAGE_RECORD_OVERHEAD))
-    for i in range(10 * per_chunk + 3):
+    total = 10 * (4096 // record) + 3
+    for i in range(total):
         writer.write(IMU_KEY, schemas.schema_for("imu"), payload, i, i)
     reader = mcapio.RecordingReader(writer.current_path)
     seen = [m.log_time_ns for m in reader.messages()]
     assert not reader.result.complete
-    assert reader.result.chunks == 10
-    assert seen == list(range(10 * per_chunk))
+    assert seen == list(range(len(seen)))
+    assert total - 4096 // record <= len(seen) < total
+    assert len(seen) == writer.flushed_messages
     writer.close()
-    reader = mcapio.RecordingReader(writer.files[0].path)
-    assert len(list(reader.messages())) == 10 * per_chunk + 3
+    path = writer.files[0].path
+    reader = mcapio.RecordingReader(path)
+    assert len(list(reader.messages())) == total
     assert reader.result.complete
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) == reader.result.chunks
+    assert all(4096 <= c.uncompressed_size < 4096 + record for c in chunks[:-1])
+    assert chunks[-1].uncompressed_size < 4096
 
 
 def test_age_bound_closes_an_idle_chunk_on_tick(tmp_path):

@@ -243,5 +243,6 @@ def test_recorder_counts_what_it_could_not_write_and_keeps_going(tmp_path):
     recorder.record("t/dev/d1/imu", messages.encode(imu(1, 1)), 2, 2)
     recorder.record("t/dev/d1/imu", b"\xc1", 3, 3)
     assert recorder.recorder_lost == 2
+    recorder.publish_counters()
     assert service.counters() == {"received": 3, "written": 1, "recorder_lost": 2}
     assert recorder.details()["recorder_lost"] == 2

@@ -76,7 +76,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
         "--queue",
         type=_positive_int,
         default=4096,
-        help="samples held before publishers are made to wait (default 4096)",
+        help="samples held before publishers are made to wait (default 512)",
     )
     record.add_argument("--fsync", action="store_true", help="fsync every closed chunk")
     add_service_arguments(record)

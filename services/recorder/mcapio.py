@@ -18,6 +18,7 @@ import socket
 import struct
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -25,9 +26,25 @@ from pathlib import Path
 from typing import BinaryIO
 
 import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import breakup_chunk
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -44,7 +61,6 @@ DEFAULT_ROTATE_BYTES = 1 << 30
 DEFAULT_ROTATE_SECONDS = 3600.0
 PROFILE = "magstep"
 LIBRARY = "magstep-recorder"
-_NEVER = 1 << 62
 
 
 def host_name() -> str:
@@ -56,6 +72,243 @@ def recording_name(prefix: str, start: datetime, host: str) -> str:
     """``{prefix}_{YYYYmmddTHHMMSS.mmmZ}_{host}.mcap`` for a recording started at ``start``."""
     stamp = start.astimezone(UTC).strftime("%Y%m%dT%H%M%S") + f".{start.microsecond // 1000:03d}Z"
     return f"{prefix}_{stamp}_{host}.mcap"
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+"""Message record up to its data: opcode, length, channel id, sequence, log and publish time."""
+_MESSAGE_FIXED = 2 + 4 + 8 + 8
+_FOOTER_HEAD = struct.Struct("<BQQQ")
+
+
+def _record_bytes(record: McapRecord) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+def _message_index_bytes(channel_id: int, flat: list[int]) -> bytes:
+    """A MessageIndex record from alternating (log time, offset in chunk) values."""
+    entries = struct.pack(f"<{len(flat)}Q", *flat)
+    head = struct.pack(
+        "<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(entries), channel_id, len(entries)
+    )
+    return head + entries
+
+
+class ChunkedFileWriter:
+    """An MCAP file written chunk by chunk (MCAP specification, records and summary section).
+
+    Messages are appended to the open chunk as packed Message records; ``close_chunk`` compresses
+    it with zstd, writes the Chunk record with its CRC, one MessageIndex per channel, and hands the
+    bytes to the operating system. Schemas and channels are written inside the chunk that first
+    uses them, so a reader from the start of a truncated file knows every channel it meets.
+    ``finish`` writes DataEnd, the summary (schemas, channels, statistics, chunk and metadata
+    indexes, summary offsets), the Footer and the closing magic.
+    """
+
+    def __init__(self, stream: BinaryIO, profile: str = PROFILE, library: str = LIBRARY) -> None:
+        self.stream = stream
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.chunk_indexes: list[ChunkIndex] = []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self.channel_counts: dict[int, int] = {}
+        self.message_count = 0
+        self.metadata_count = 0
+        self.start_time = 0
+        self.end_time = 0
+        self._compressor = zstandard.ZstdCompressor(level=3)
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._index: dict[int, list[int]] = {}
+        self._chunk_messages = 0
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._offset = 0
+        self._write(_MAGIC + _record_bytes(Header(profile=profile, library=library)))
+
+    @property
+    def pending_bytes(self) -> int:
+        """Uncompressed bytes of the open chunk."""
+        return self._size
+
+    @property
+    def pending_messages(self) -> int:
+        """Messages in the open chunk."""
+        return self._chunk_messages
+
+    @property
+    def offset(self) -> int:
+        """Bytes written to the file so far."""
+        return self._offset
+
+    def _write(self, data: bytes) -> None:
+        self.stream.write(data)
+        self._offset += len(data)
+
+    def _append(self, data: bytes) -> None:
+        self._parts.append(data)
+        self._size += len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A new schema id; the record goes into the open chunk."""
+        schema = Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data)
+        self.schemas[schema.id] = schema
+        self._append(_record_bytes(schema))
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        """A new channel id; the record goes into the open chunk."""
+        channel = Channel(
+            id=len(self.channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata={},
+        )
+        self.channels[channel.id] = channel
+        self.channel_counts[channel.id] = 0
+        self._append(_record_bytes(channel))
+        return channel.id
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        """Append one Message record to the open chunk."""
+        offset = self._size
+        head = _MESSAGE_HEAD.pack(
+            Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time
+        )
+        self._parts.append(head)
+        self._parts.append(data)
+        self._size = offset + len(head) + len(data)
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index.append(log_time)
+        index.append(offset)
+        self.channel_counts[channel_id] += 1
+        if self._chunk_messages == 0:
+            self._chunk_start = self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        self._chunk_messages += 1
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A Metadata record in the data section (outside chunks), indexed in the summary."""
+        data = _record_bytes(Metadata(name=name, metadata=values))
+        self.metadata_indexes.append(
+            MetadataIndex(offset=self._offset, length=len(data), name=name)
+        )
+        self.metadata_count += 1
+        self._write(data)
+
+    def close_chunk(self) -> None:
+        """Compress and write the open chunk and its message indexes (no-op when empty)."""
+        if not self._parts:
+            return
+        if self._chunk_messages == 0:
+            return
+        body = b"".join(self._parts)
+        compressed = self._compressor.compress(body)
+        chunk = Chunk(
+            compression="zstd",
+            data=compressed,
+            message_start_time=self._chunk_start,
+            message_end_time=self._chunk_end,
+            uncompressed_crc=zlib.crc32(body),
+            uncompressed_size=len(body),
+        )
+        chunk_bytes = _record_bytes(chunk)
+        chunk_offset = self._offset
+        index_offsets: dict[int, int] = {}
+        index_parts = []
+        at = chunk_offset + len(chunk_bytes)
+        for channel_id, entries in self._index.items():
+            data = _message_index_bytes(channel_id, entries)
+            index_offsets[channel_id] = at
+            at += len(data)
+            index_parts.append(data)
+        index_bytes = b"".join(index_parts)
+        self._write(chunk_bytes + index_bytes)
+        self.chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=len(chunk_bytes),
+                message_index_offsets=index_offsets,
+                message_index_length=len(index_bytes),
+                compression="zstd",
+                compressed_size=len(compressed),
+                uncompressed_size=len(body),
+            )
+        )
+        if self.message_count == 0:
+            self.start_time, self.end_time = self._chunk_start, self._chunk_end
+        else:
+            self.start_time = min(self.start_time, self._chunk_start)
+            self.end_time = max(self.end_time, self._chunk_end)
+        self.message_count += self._chunk_messages
+        self._parts, self._size, self._index, self._chunk_messages = [], 0, {}, 0
+        self.stream.flush()
+
+    def finish(self) -> None:
+        """Close the open chunk, write DataEnd, the summary section, Footer and magic."""
+        self.close_chunk()
+        self._parts, self._size = [], 0
+        self._write(_record_bytes(DataEnd(data_section_crc=0)))
+        summary_start = self._offset
+        groups: list[tuple[int, list[McapRecord]]] = [
+            (Opcode.SCHEMA, list(self.schemas.values())),
+            (Opcode.CHANNEL, list(self.channels.values())),
+            (
+                Opcode.STATISTICS,
+                [
+                    Statistics(
+                        message_count=self.message_count,
+                        schema_count=len(self.schemas),
+                        channel_count=len(self.channels),
+                        attachment_count=0,
+                        metadata_count=self.metadata_count,
+                        chunk_count=len(self.chunk_indexes),
+                        message_start_time=self.start_time,
+                        message_end_time=self.end_time,
+                        channel_message_counts=dict(self.channel_counts),
+                    )
+                ],
+            ),
+            (Opcode.CHUNK_INDEX, list(self.chunk_indexes)),
+            (Opcode.METADATA_INDEX, list(self.metadata_indexes)),
+        ]
+        summary = bytearray()
+        offsets = []
+        for opcode, records in groups:
+            if not records:
+                continue
+            group = b"".join(_record_bytes(r) for r in records)
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + len(summary),
+                    group_length=len(group),
+                )
+            )
+            summary += group
+        summary_offset_start = summary_start + len(summary)
+        summary += b"".join(_record_bytes(o) for o in offsets)
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(
+            _FOOTER_HEAD.pack(Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc
+        )
+        footer = Footer(
+            summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc
+        )
+        self._write(bytes(summary) + _record_bytes(footer) + _MAGIC)
+        self.stream.flush()
 
 
 @dataclass
@@ -116,19 +369,18 @@ class RecordingWriter:
         self.flushed_messages = 0
         self._lock = threading.Lock()
         self._stream: BinaryIO | None = None
-        self._writer: Writer | None = None
-        self._schema_ids: dict[SchemaSpec, int] = {}
-        self._channel_ids: dict[tuple[str, SchemaSpec], int] = {}
-        self._chunk_pending = 0
-        self._chunk_opened = 0.0
-        self._file_opened = 0.0
+        self._file: ChunkedFileWriter | None = None
+        self._channels: dict[tuple[str, str], tuple[int, TopicCounters]] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._chunk_deadline = 0.0
+        self._file_deadline = 0.0
         self._closed = False
 
     @property
     def current_path(self) -> Path | None:
         """The file being written, None before the first message and after close."""
         with self._lock:
-            return self.files[-1].path if self._writer is not None else None
+            return self.files[-1].path if self._file is not None else None
 
     def write(
         self,
@@ -141,57 +393,48 @@ class RecordingWriter:
     ) -> None:
         """Append one message on the channel (topic, schema)."""
         with self._lock:
-            if self._closed:
-                raise RuntimeError("writer is closed")
             now = time.monotonic()
-            if self._writer is not None and now - self._file_opened >= self.rotate_seconds:
-                self._finish_file()
-            if self._writer is None:
-                self._open_file(now)
-            writer = self._writer
-            assert writer is not None
-            channel_id = self._channel_ids.get((topic, schema))
-            if channel_id is None:
-                channel_id = self._register(writer, topic, schema)
-            if self._chunk_pending == 0:
-                self._chunk_opened = now
-            writer.add_message(channel_id, log_time_ns, data, publish_time_ns, sequence)
-            size = len(data)
-            self._chunk_pending += size + MESSAGE_RECORD_OVERHEAD
-            counters = self.topics.get(topic)
-            if counters is None:
-                counters = self.topics[topic] = TopicCounters()
+            file = self._file
+            if file is None or now >= self._file_deadline:
+                if self._closed:
+                    raise RuntimeError("writer is closed")
+                if file is not None:
+                    self._finish_file()
+                file = self._open_file(now)
+            channel = self._channels.get((topic, schema.name))
+            if channel is None:
+                channel = self._register(file, topic, schema)
+            if file.pending_messages == 0:
+                self._chunk_deadline = now + self.chunk_seconds
+            file.add_message(channel[0], log_time_ns, data, publish_time_ns, sequence)
+            counters = channel[1]
             counters.messages += 1
-            counters.bytes += size
+            counters.bytes += len(data)
             self.messages += 1
-            self.files[-1].messages += 1
-            if (
-                self._chunk_pending >= self.chunk_bytes
-                or now - self._chunk_opened >= self.chunk_seconds
-            ):
+            if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
                 self._close_chunk()
 
     def tick(self) -> None:
         """Close the open chunk if old enough, and the file if it is; call about every 0.1 s."""
         with self._lock:
-            if self._writer is None:
+            if self._file is None:
                 return
             now = time.monotonic()
-            if self._chunk_pending and now - self._chunk_opened >= self.chunk_seconds:
-                self._close_chunk()
-            if now - self._file_opened >= self.rotate_seconds:
+            if now >= self._file_deadline:
                 self._finish_file()
+            elif self._file.pending_messages and now >= self._chunk_deadline:
+                self._close_chunk()
 
     def flush(self) -> None:
         """Close the open chunk now."""
         with self._lock:
-            if self._writer is not None and self._chunk_pending:
+            if self._file is not None:
                 self._close_chunk()
 
     def close(self) -> None:
         """Write the open chunk, summary and indexes, and close the file."""
         with self._lock:
-            if self._writer is not None:
+            if self._file is not None:
                 self._finish_file()
             self._closed = True
 
@@ -201,16 +444,21 @@ class RecordingWriter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _register(self, writer: Writer, topic: str, schema: SchemaSpec) -> int:
-        schema_id = self._schema_ids.get(schema)
+    def _register(
+        self, file: ChunkedFileWriter, topic: str, schema: SchemaSpec
+    ) -> tuple[int, TopicCounters]:
+        schema_id = self._schema_ids.get(schema.name)
         if schema_id is None:
-            schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
-            self._schema_ids[schema] = schema_id
-        channel_id = writer.register_channel(topic, schema.message_encoding, schema_id)
-        self._channel_ids[(topic, schema)] = channel_id
-        return channel_id
+            schema_id = file.register_schema(schema.name, schema.encoding, schema.data)
+            self._schema_ids[schema.name] = schema_id
+        counters = self.topics.get(topic)
+        if counters is None:
+            counters = self.topics[topic] = TopicCounters()
+        channel = (file.register_channel(topic, schema.message_encoding, schema_id), counters)
+        self._channels[(topic, schema.name)] = channel
+        return channel
 
-    def _open_file(self, now: float) -> None:
+    def _open_file(self, now: float) -> ChunkedFileWriter:
         start = datetime.now(UTC)
         name = recording_name(self.prefix, start, self.host)
         path = self.out_dir / name
@@ -219,44 +467,46 @@ class RecordingWriter:
             path = self.out_dir / f"{name[:-5]}-{suffix}.mcap"
             suffix += 1
         stream = open(path, "xb")  # noqa: SIM115 - closed in _finish_file
-        writer = Writer(stream, chunk_size=_NEVER, compression=CompressionType.ZSTD)
-        writer.start(profile=PROFILE, library=LIBRARY)
-        info = {"host": self.host, "start_utc": start.isoformat(), **self.metadata}
-        writer.add_metadata("recording", info)
+        file = ChunkedFileWriter(stream)
+        file.add_metadata(
+            "recording", {"host": self.host, "start_utc": start.isoformat(), **self.metadata}
+        )
         stream.flush()
-        self._stream, self._writer = stream, writer
+        self._stream, self._file = stream, file
         self._schema_ids.clear()
-        self._channel_ids.clear()
-        self._chunk_pending = 0
-        self._file_opened = now
+        self._channels.clear()
+        self._file_deadline = now + self.rotate_seconds
         self.files.append(FileStats(path))
         log.info("recording_file_opened path=%s", path)
+        return file
 
     def _close_chunk(self) -> None:
-        assert self._writer is not None and self._stream is not None
-        self._writer.flush()
+        assert self._file is not None and self._stream is not None
+        before = self._file.message_count
+        self._file.close_chunk()
+        if self._file.message_count == before:
+            return
         if self.fsync:
             os.fsync(self._stream.fileno())
-        self._chunk_pending = 0
+        stats = self.files[-1]
+        stats.messages = self._file.message_count
+        stats.chunks = len(self._file.chunk_indexes)
         self.flushed_messages = self.messages
-        self.files[-1].chunks += 1
-        if self._stream.tell() >= self.rotate_bytes:
+        if self._file.offset >= self.rotate_bytes:
             self._finish_file()
 
     def _finish_file(self) -> None:
-        assert self._writer is not None and self._stream is not None
-        if self._chunk_pending:
-            self.files[-1].chunks += 1
-        self._writer.finish()
-        self._stream.flush()
+        assert self._file is not None and self._stream is not None
+        self._file.finish()
         if self.fsync:
             os.fsync(self._stream.fileno())
         self._stream.close()
-        self._writer = self._stream = None
-        self._chunk_pending = 0
-        self.flushed_messages = self.messages
         stats = self.files[-1]
+        stats.messages = self._file.message_count
+        stats.chunks = len(self._file.chunk_indexes)
         stats.closed = True
+        self._file = self._stream = None
+        self.flushed_messages = self.messages
         log.info(
             "recording_file_closed path=%s messages=%d chunks=%d",
             stats.path,
@@ -296,7 +546,6 @@ class RecordingFormatError(ValueError):
     """A file that is not an MCAP recording at all (bad magic, unreadable header)."""
 
 
-_MAGIC = b"\x89MCAP0\r\n"
 _TRUNCATION_ERRORS = (
     McapError,
     struct.error,

@@ -31,7 +31,7 @@ from services.runtime import Service
 log = logging.getLogger("magstep.recorder")
 
 SERVICE_NAME = "recorder"
-DEFAULT_QUEUE = 4096
+DEFAULT_QUEUE = 512
 TICK_SECONDS = 0.1
 
 
@@ -51,14 +51,20 @@ class Recorder:
         self.queue = queue
         self.lost_samples: dict[str, schemas.CounterGaps] = {}
         self.sequences: dict[str, int] = {}
-        self.recorder_lost = 0
+        self.received = 0
+        self.written = 0
         self.raw = 0
+        self.lost_total = 0
+        self.recorder_lost = 0
+        self._published: dict[str, int] = {}
+        self._count_lock = threading.Lock()
         self._subscriber: bus.ChannelSubscriber | None = None
         self._ticker: threading.Thread | None = None
 
     def start(self) -> None:
         """Subscribe and start the chunk timer; the service must be started."""
         assert self.service.session is not None
+        self.service.add_closer(self.publish_counters)
         self.service.add_closer(self.writer.close)
         self.service.add_details(self.details)
         self._subscriber = bus.ChannelSubscriber(
@@ -80,21 +86,42 @@ class Recorder:
                 self.writer.tick()
             except Exception:
                 log.exception("chunk_close_failed")
+            self.publish_counters()
+
+    def publish_counters(self) -> None:
+        """Move this recorder's counts into the service counters (kept local on the hot path)."""
+        with self._count_lock:
+            self._publish_counters()
+
+    def _publish_counters(self) -> None:
+        current = {
+            "received": self.received,
+            "written": self.written,
+            "raw": self.raw,
+            "lost_samples": self.lost_total,
+            "recorder_lost": self.recorder_lost,
+        }
+        for name, value in current.items():
+            delta = value - self._published.get(name, 0)
+            if delta:
+                self.service.count(name, delta)
+                self._published[name] = value
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         """Record one sample; nothing in its payload can make this raise."""
         received_ns = time.time_ns()
-        key = str(sample.key_expr)
-        payload = sample.payload.to_bytes()
         stamp = sample.timestamp
-        publish_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else received_ns
-        self.record(key, payload, received_ns, publish_ns)
+        self.record(
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            received_ns,
+            stamp.get_time_as_ntp64().as_nanos() if stamp is not None else received_ns,
+        )
 
     def record(self, key: str, payload: bytes, received_ns: int, publish_ns: int) -> None:
         """Classify and write one payload received on ``key``."""
-        self.service.count("received")
+        self.received += 1
         found = schemas.classify(payload)
-        log_ns = found.log_time_ns if found.log_time_ns is not None else received_ns
         sequence = self.sequences.get(key, 0) + 1
         self.sequences[key] = sequence
         try:
@@ -102,32 +129,28 @@ class Recorder:
                 key,
                 schemas.schema_for(found.kind),
                 payload,
-                log_ns,
+                received_ns if found.log_time_ns is None else found.log_time_ns,
                 publish_ns,
                 sequence & 0xFFFFFFFF,
             )
         except Exception as exc:
             self.recorder_lost += 1
-            self.service.count("recorder_lost")
             log.error("write_failed key=%s bytes=%d error=%r", key, len(payload), exc)
             return
-        self.service.count("written")
-        if found.kind == schemas.RAW_KIND:
+        self.written += 1
+        kind = found.kind
+        if kind == schemas.RAW_KIND:
             self.raw += 1
-            self.service.count("raw")
-            return
-        body = found.body
-        assert body is not None
-        if found.kind in schemas.COUNTER_KINDS:
+        elif kind in schemas.COUNTER_KINDS:
             gaps = self.lost_samples.get(key)
             if gaps is None:
                 gaps = self.lost_samples[key] = schemas.CounterGaps()
-            lost = gaps.update(body.get("counter"))
+            lost = gaps.update(found.body.get("counter"))  # type: ignore[union-attr]
             if lost:
-                self.service.count("lost_samples", lost)
+                self.lost_total += lost
                 log.warning("counter_gap key=%s lost_samples=%d", key, lost)
-        elif found.kind == "pose":
-            self._record_foxglove(key, body, publish_ns)
+        elif kind == "pose":
+            self._record_foxglove(key, found.body, publish_ns)  # type: ignore[arg-type]
 
     def _record_foxglove(self, key: str, body: dict[str, Any], publish_ns: int) -> None:
         topic = key + schemas.FOXGLOVE_TOPIC_SUFFIX
@@ -139,7 +162,6 @@ class Recorder:
 
     def _on_error(self, sample: zenoh.Sample, exc: BaseException) -> None:
         self.recorder_lost += 1
-        self.service.count("recorder_lost")
         log.error("record_failed key=%s error=%r", sample.key_expr, exc, exc_info=exc)
 
     def details(self) -> dict[str, Any]:
