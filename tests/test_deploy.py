@@ -1,0 +1,457 @@
+"""The deploy/zenoh configs, for real: each loads, `magstep` runs with it, TLS, mutual TLS,
+user/password and access control admit and refuse what they should, with routers and services as
+separate processes on loopback ports."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import PROJECT_ROOT, free_port, magstep_command, start_magstep, wait_until
+
+from common import bus, messages
+
+pytestmark = pytest.mark.e2e
+
+ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
+MAKE_CERTS = PROJECT_ROOT / "deploy" / "certs" / "make-certs.sh"
+CONFIGS = sorted(p.name for p in ZENOH_DIR.glob("*.json5"))
+TLS_CONFIGS = [n for n in CONFIGS if "tls" in n]
+PLAIN_CONFIGS = ["peer-loopback.json5", "router.json5", "client.json5", "peer-lan.json5"]
+NEEDS_OPENSSL = pytest.mark.skipif(
+    shutil.which("openssl") is None,
+    reason="openssl is not installed (apt-get install openssl): make-certs.sh needs it",
+)
+
+_copies = itertools.count()
+UNCLEAR_CONFIG_ERRORS = pytest.mark.xfail(
+    strict=True,
+    reason="a broken or missing --config file ends `magstep` in a traceback "
+    "(common.bus.make_config lets zenoh.ZError / FileNotFoundError out uncaught)",
+)
+
+# What a deployment edits, and what a test on this machine puts instead.
+PLACEHOLDERS = {
+    "router.site.example:7447": "127.0.0.1:{port}",
+    "0.0.0.0:7447": "127.0.0.1:{port}",
+    "127.0.0.1:7447": "127.0.0.1:{port}",
+    "tcp/0.0.0.0:0": "tcp/127.0.0.1:0",
+}
+
+
+def localise(
+    name: str,
+    out_dir: pathlib.Path,
+    port: int,
+    certs: pathlib.Path | None = None,
+    users: pathlib.Path | None = None,
+    replace: dict[str, str] | None = None,
+) -> pathlib.Path:
+    """A copy of deploy/zenoh/NAME with the router on 127.0.0.1:PORT and the given cert and user
+    files; fails if anything that points off this machine or into /etc is left."""
+    text = (ZENOH_DIR / name).read_text()
+    for placeholder, local in PLACEHOLDERS.items():
+        text = text.replace(placeholder, local.format(port=port))
+    if certs is not None:
+        text = text.replace("/etc/magstep/certs", str(certs))
+    if users is not None:
+        text = text.replace("/etc/magstep/users.txt", str(users))
+    for old, new in (replace or {}).items():
+        assert old in text, f"{name} no longer contains {old!r}"
+        text = text.replace(old, new)
+    body = "\n".join(line.split("//")[0] for line in text.splitlines())
+    for left in ("router.site.example", "0.0.0.0", "/etc/magstep"):
+        assert left not in body, f"{name}: {left} left after localising"
+    out = out_dir / f"{pathlib.Path(name).stem}-{port}-{next(_copies)}.json5"
+    out.write_text(text)
+    return out
+
+
+def run_status(config: pathlib.Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        magstep_command("status", "--config", str(config), "--json", *extra),
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def services_listed(config: pathlib.Path) -> set[str]:
+    out = run_status(config)
+    return {e["service"] for e in json.loads(out.stdout)} if out.returncode == 0 else set()
+
+
+class Processes:
+    """Processes started by a test, each in its own group, all stopped at the end."""
+
+    def __init__(self, tmp_path: pathlib.Path) -> None:
+        self.tmp_path = tmp_path
+        self.procs: list[subprocess.Popen] = []
+
+    def magstep(self, label: str, *args: str) -> subprocess.Popen:
+        proc = start_magstep(*args, log_path=self.tmp_path / f"{label}.log")
+        self.procs.append(proc)
+        return proc
+
+    def tap(self, label: str, *args: str) -> tuple[subprocess.Popen, pathlib.Path]:
+        out = self.tmp_path / f"{label}.out"
+        with open(out, "wb") as stdout, open(self.tmp_path / f"{label}.log", "wb") as stderr:
+            proc = subprocess.Popen(
+                magstep_command("tap", *args),
+                cwd=PROJECT_ROOT,
+                stdout=stdout,
+                stderr=stderr,
+                start_new_session=True,
+            )
+        self.procs.append(proc)
+        return proc, out
+
+    def log(self, label: str) -> str:
+        path = self.tmp_path / f"{label}.log"
+        return path.read_text() if path.exists() else ""
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(10)
+
+
+@pytest.fixture
+def processes(tmp_path):
+    procs = Processes(tmp_path)
+    yield procs
+    procs.stop()
+
+
+def tap_lines(path: pathlib.Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def imu_block(device: str, counters: list[int]) -> messages.ImuBlock:
+    n = len(counters)
+    return messages.ImuBlock(
+        device=device,
+        t_device=np.asarray(counters, dtype=float) * 0.01,
+        counter=np.asarray(counters),
+        t_host=np.full(n, time.time()),
+        acc=np.tile([0.0, 0.0, 9.81], (n, 1)),
+        gyr=np.zeros((n, 3)),
+    )
+
+
+def make_certs(out: pathlib.Path) -> pathlib.Path:
+    subprocess.run(["sh", str(MAKE_CERTS), str(out)], check=True, capture_output=True, timeout=60)
+    return out
+
+
+# --- every file ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_every_config_loads_with_zenoh_and_keeps_multicast_scouting_off(name):
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / name))
+    mode = json.loads(conf.get_json("mode"))
+    assert mode == name.split("-")[0].removesuffix(".json5")
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    endpoints = json.loads(
+        conf.get_json("connect/endpoints" if mode == "client" else "listen/endpoints")
+    )
+    assert endpoints, f"{name} names no endpoint"
+    assert (ZENOH_DIR / name).read_text().lstrip().startswith("//"), (
+        f"{name} says nothing of its use"
+    )
+
+
+def test_the_expected_set_of_configs_exists():
+    expected = {
+        "peer-loopback.json5", "router.json5", "client.json5", "peer-lan.json5",
+        "router-tls.json5", "client-tls.json5", "router-mtls.json5", "client-mtls.json5",
+        "router-usrpwd.json5", "client-usrpwd.json5", "router-acl.json5",
+    }  # fmt: skip
+    assert expected <= set(CONFIGS)
+    assert (ZENOH_DIR / "users.txt.example").exists()
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] ',
+        '{ mode: "client", bogus: 1 }',
+    ],
+    ids=["not-json5", "unknown-key"],
+)
+@UNCLEAR_CONFIG_ERRORS
+def test_a_broken_config_is_refused_by_magstep_with_a_message_naming_it(text, tmp_path):
+    broken = tmp_path / "broken.json5"
+    broken.write_text(text)
+    out = run_status(broken)
+    assert out.returncode != 0
+    assert "broken.json5" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+@UNCLEAR_CONFIG_ERRORS
+def test_a_missing_config_is_refused_by_magstep_with_a_message_naming_it(tmp_path):
+    out = run_status(tmp_path / "absent.json5")
+    assert out.returncode != 0
+    assert "absent.json5" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize("name", PLAIN_CONFIGS)
+def test_magstep_status_runs_with_each_plain_config_and_sees_the_router(name, tmp_path, processes):
+    port = free_port()
+    processes.magstep("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
+    config = localise(name, tmp_path, port)
+    if name.startswith("router"):
+        # A second router that reaches the first one: status runs as that router.
+        other = free_port()
+        config.write_text(
+            config.read_text()
+            .replace(f"127.0.0.1:{port}", f"127.0.0.1:{other}")
+            .replace(
+                "connect: { endpoints: [] }", f'connect: {{ endpoints: ["tcp/127.0.0.1:{port}"] }}'
+            )
+        )
+    listed = wait_until(lambda: "router" in services_listed(config), 120)
+    assert listed, f"magstep status --config {name} did not see the router: {run_status(config)}"
+
+
+def test_magstep_router_listens_where_the_router_config_says(tmp_path, processes):
+    port = free_port()
+    config = localise("router.json5", tmp_path, port)
+    processes.magstep("router", "router", "--config", str(config))
+    client = localise("client.json5", tmp_path, port)
+    assert wait_until(lambda: "router" in services_listed(client), 120), processes.log("router")
+
+
+# --- TLS ------------------------------------------------------------------------------------------
+
+
+@NEEDS_OPENSSL
+def test_make_certs_writes_a_ca_router_and_client_that_verify(tmp_path):
+    certs = make_certs(tmp_path / "certs")
+    for f in (
+        "ca.pem",
+        "ca-key.pem",
+        "router.pem",
+        "router-key.pem",
+        "client.pem",
+        "client-key.pem",
+    ):
+        assert (certs / f).stat().st_size > 0
+    assert (certs / "router-key.pem").stat().st_mode & 0o077 == 0
+    out = subprocess.run(
+        ["openssl", "verify", "-CAfile", str(certs / "ca.pem"), str(certs / "router.pem"),
+         str(certs / "client.pem")],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert out.stdout.count(": OK") == 2
+    text = subprocess.run(
+        ["openssl", "x509", "-in", str(certs / "router.pem"), "-noout", "-text"],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    assert "IP Address:127.0.0.1" in text and "DNS:router.site.example" in text
+
+
+def test_make_certs_without_a_folder_says_how_to_call_it():
+    out = subprocess.run(["sh", str(MAKE_CERTS)], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and "usage" in out.stderr
+
+
+@NEEDS_OPENSSL
+@pytest.mark.parametrize("variant", ["tls", "mtls"])
+def test_tls_router_and_a_service_meet_and_a_client_without_the_ca_is_refused(
+    variant, tmp_path, processes
+):
+    certs = make_certs(tmp_path / "certs")
+    stranger = make_certs(tmp_path / "stranger")
+    port = free_port()
+    router = localise(f"router-{variant}.json5", tmp_path, port, certs=certs)
+    client = localise(f"client-{variant}.json5", tmp_path, port, certs=certs)
+    processes.magstep("router", "router", "--config", str(router))
+    # A client-mode service exits when no router answers: start it once the router is up.
+    up = wait_until(lambda: "router" in services_listed(client), 120)
+    assert up, f"no TLS router: {run_status(client)} {processes.log('router')}"
+    processes.tap("tap", "--config", str(client), "magstep/dev/**")
+    both = wait_until(lambda: {"router", "tap"} <= services_listed(client), 120)
+    assert both, f"router and tap not both listed: {run_status(client)} {processes.log('router')}"
+
+    ca_line = f'root_ca_certificate: "{certs}/ca.pem",'
+    refused = {
+        "no CA": localise(f"client-{variant}.json5", tmp_path, port, certs=certs,
+                          replace={ca_line: ""}),
+        "another CA": localise(f"client-{variant}.json5", tmp_path, port, certs=certs,
+                               replace={f"{certs}/ca.pem": f"{stranger}/ca.pem"}),
+        "plain TCP": localise("client.json5", tmp_path, port),
+    }  # fmt: skip
+    if variant == "mtls":
+        refused["no client certificate"] = localise(
+            "client-mtls.json5", tmp_path, port, certs=certs,
+            replace={f'connect_certificate: "{certs}/client.pem",': "",
+                     f'connect_private_key: "{certs}/client-key.pem",': ""},
+        )  # fmt: skip
+        refused["a client certificate of another CA"] = localise(
+            "client-mtls.json5", tmp_path, port, certs=certs,
+            replace={f"{certs}/client.pem": f"{stranger}/client.pem",
+                     f"{certs}/client-key.pem": f"{stranger}/client-key.pem"},
+        )  # fmt: skip
+    for why, config in refused.items():
+        out = run_status(config)
+        assert out.returncode != 0, f"{why}: status connected: {out.stdout}"
+        assert "cannot reach the bus" in out.stderr, f"{why}: {out.stderr}"
+    assert "router" in services_listed(client), "the router went down after refusing clients"
+
+
+# --- user/password --------------------------------------------------------------------------------
+
+
+def users_file(tmp_path: pathlib.Path) -> pathlib.Path:
+    users = tmp_path / "users.txt"
+    shutil.copy(ZENOH_DIR / "users.txt.example", users)
+    return users
+
+
+def client_as(tmp_path, port, user, password) -> pathlib.Path:
+    return localise(
+        "client-usrpwd.json5", tmp_path, port,
+        replace={'user: "observer"': f"user: {json.dumps(user)}",
+                 'password: "change-me-observer"': f"password: {json.dumps(password)}"},
+    )  # fmt: skip
+
+
+def test_usrpwd_router_admits_the_right_password_only(tmp_path, processes):
+    users = users_file(tmp_path)
+    port = free_port()
+    processes.magstep(
+        "router",
+        "router",
+        "--config",
+        str(localise("router-usrpwd.json5", tmp_path, port, users=users)),
+    )
+    good = localise("client-usrpwd.json5", tmp_path, port)
+    assert wait_until(lambda: "router" in services_listed(good), 120), processes.log("router")
+    refused = {
+        "wrong password": client_as(tmp_path, port, "observer", "not-the-password"),
+        "unknown user": client_as(tmp_path, port, "intruder", "change-me-observer"),
+        "no credentials": localise("client.json5", tmp_path, port),
+    }
+    for why, config in refused.items():
+        out = run_status(config)
+        assert out.returncode != 0, f"{why}: status connected: {out.stdout}"
+        assert "cannot reach the bus" in out.stderr, f"{why}: {out.stderr}"
+    assert "router" in services_listed(good)
+
+
+# --- access control -------------------------------------------------------------------------------
+
+
+def session_as(tmp_path, port, user) -> zenoh.Session:
+    return zenoh.open(
+        zenoh.Config.from_file(str(client_as(tmp_path, port, user, f"change-me-{user}")))
+    )
+
+
+def test_acl_lets_each_service_put_its_own_streams_only(tmp_path, processes):
+    users = users_file(tmp_path)
+    port = free_port()
+    processes.magstep(
+        "router",
+        "router",
+        "--config",
+        str(localise("router-acl.json5", tmp_path, port, users=users)),
+    )
+    observer = client_as(tmp_path, port, "observer", "change-me-observer")
+    assert wait_until(lambda: "router" in services_listed(observer), 120), processes.log("router")
+    tap, tap_out = processes.tap("tap", "--config", str(observer), "magstep/dev/**")
+    both = wait_until(lambda: {"router", "tap"} <= services_listed(observer), 120)
+    assert both, f"under the ACL, status does not list router and tap: {run_status(observer)}"
+
+    with (
+        session_as(tmp_path, port, "acquisition") as acquisition,
+        session_as(tmp_path, port, "calibration") as calibration,
+    ):
+        acq_pose = bus.declare_publisher(acquisition, "magstep/dev/d1/pose")
+        acq_imu = bus.declare_publisher(acquisition, "magstep/dev/d1/imu")
+        cal_imu = bus.declare_publisher(calibration, "magstep/dev/d1/imu")
+        cal_corrected = bus.declare_publisher(calibration, "magstep/dev/d1/mag/corrected")
+        for pub in (acq_pose, acq_imu, cal_imu, cal_corrected):
+            assert wait_until(lambda p=pub: p.matching_status.matching, 120), pub.key_expr
+        # The denied put goes first on the same session and priority: had it passed the router,
+        # it would reach the tap before the allowed one that follows it.
+        acq_pose.put(b"not a pose at all")
+        acq_imu.put(messages.encode(imu_block("d1", [1, 2, 3])))
+        cal_imu.put(messages.encode(imu_block("d1", [666])))
+        cal_corrected.put(messages.encode(imu_block("d1", [7, 8])))
+        arrived = wait_until(lambda: len(tap_lines(tap_out)) >= 2, 120)
+        assert arrived, f"allowed puts did not arrive: {tap_lines(tap_out)} {processes.log('tap')}"
+        lines = tap_lines(tap_out)
+        assert sorted((x["key"], x["counter"]) for x in lines) == [
+            ("magstep/dev/d1/imu", [1, 2, 3]),
+            ("magstep/dev/d1/mag/corrected", [7, 8]),
+        ]
+
+        def tap_counters():
+            return {e["service"]: e for e in json.loads(run_status(observer).stdout)}["tap"][
+                "counters"
+            ]
+
+        # The denied pose would have been counted as rejected (it is not msgpack) had it arrived.
+        assert tap_counters().get("rejected", 0) == 0
+        assert tap.poll() is None
+
+
+def test_acl_keeps_observers_from_publishing_and_everyone_inside_the_namespace(tmp_path, processes):
+    users = users_file(tmp_path)
+    port = free_port()
+    processes.magstep(
+        "router",
+        "router",
+        "--config",
+        str(localise("router-acl.json5", tmp_path, port, users=users)),
+    )
+    observer = client_as(tmp_path, port, "observer", "change-me-observer")
+    assert wait_until(lambda: "router" in services_listed(observer), 120)
+    inside: list[bytes] = []
+    outside: list[bytes] = []
+    everything: list[bytes] = []
+    with (
+        session_as(tmp_path, port, "observer") as reader,
+        session_as(tmp_path, port, "acquisition") as acquisition,
+        session_as(tmp_path, port, "recorder") as recorder,
+    ):
+        reader.declare_subscriber("magstep/**", lambda s: inside.append(s.payload.to_bytes()))
+        reader.declare_subscriber("elsewhere/**", lambda s: outside.append(s.payload.to_bytes()))
+        reader.declare_subscriber("**", lambda s: everything.append(s.payload.to_bytes()))
+        reader.declare_queryable(
+            "magstep/status/reader/r1", lambda q: q.reply(q.key_expr, b"reader here")
+        )
+        own = bus.declare_publisher(acquisition, "magstep/dev/d1/mag/raw")
+        foreign = bus.declare_publisher(recorder, "magstep/dev/d1/mag/raw")
+        for pub in (own, foreign):
+            assert wait_until(lambda p=pub: p.matching_status.matching, 120), pub.key_expr
+        acquisition.put("elsewhere/dev/d1/imu", b"outside the namespace")
+        own.put(b"raw from acquisition")
+        foreign.put(b"raw from the recorder")
+        # A query from the recorder's session follows its put through the router to the reader:
+        # once answered, a put that had been let through would already have been delivered.
+        replies = [r.ok.payload.to_bytes() for r in recorder.get("magstep/status/reader/r1",
+                                                                 timeout=10) if r.ok]  # fmt: skip
+        assert replies == [b"reader here"], "the ACL refused a status query it should allow"
+        assert wait_until(lambda: b"raw from acquisition" in inside, 120)
+    assert inside == [b"raw from acquisition"], "the recorder (no put right) got its put through"
+    assert outside == [], "a put outside the namespace was delivered"
+    assert everything == [b"raw from acquisition"], "a subscription to ** saw more than it may"
