@@ -5,13 +5,16 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import struct
 
 import msgpack
 import numpy as np
 import pytest
+import zstandard
 from conftest import wait_until
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
+from mcap.records import Chunk, Message, MessageIndex
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from common import messages
@@ -308,3 +311,31 @@ def test_pose_in_frame_reorders_the_quaternion():
         schemas.pose_in_frame({"t_host": [1.0], "position": [[1, 2]], "quaternion": [[1, 0, 0, 0]]})
         == []
     )
+
+
+def test_files_pass_the_mcap_readers_crc_checks_and_message_indexes_point_at_messages(tmp_path):
+    writer = mcapio.RecordingWriter(tmp_path, chunk_bytes=2500)
+    for i in range(120):
+        write_classified(writer, IMU_KEY, imu_payload(i), now_ns=i)
+        write_classified(writer, MAG_KEY, mag_payload(i), now_ns=i)
+    writer.close()
+    path = writer.files[0].path
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert sum(1 for _ in reader.iter_messages()) == 240
+    with open(path, "rb") as f:
+        records = list(StreamReader(f, emit_chunks=True, validate_crcs=True).records)
+    chunks = [r for r in records if isinstance(r, Chunk)]
+    indexes = [r for r in records if isinstance(r, MessageIndex)]
+    assert len(chunks) > 5 and len(indexes) == 2 * len(chunks)
+    checked = 0
+    for chunk, pair in zip(chunks, zip(indexes[::2], indexes[1::2], strict=True), strict=True):
+        body = zstandard.ZstdDecompressor().decompress(chunk.data, chunk.uncompressed_size)
+        for index in pair:
+            for log_time, offset in index.records:
+                opcode, _, channel_id, _, message_log_time = struct.unpack_from(
+                    "<BQHIQ", body, offset
+                )
+                assert (opcode, message_log_time) == (Opcode.MESSAGE, log_time)
+                checked += 1
+    assert checked == 240
