@@ -202,3 +202,18 @@ def test_pty_unplug_comes_back_at_the_same_link_and_pause_drops_output(tmp_path)
     finally:
         stop.set()
         thread.join(5)
+
+
+def test_default_scenario_joins_into_a_seamless_loop():
+    """calibrate_and_walk: noise-free rate of turn integrated sample by sample gives back the
+    attitude everywhere, across the joins and around the loop."""
+    from common.sim import rotation
+
+    motion = emulator.SimulatedMotion(MotionSettings(noise=False), 100)
+    q = motion._real["Quaternion"]
+    gyr = motion._real["RateOfTurn"]
+    predicted = rotation.multiply(q, rotation.exp(gyr / 100.0))
+    following = np.roll(q, -1, axis=0)
+    assert np.max(rotation.angle_between(predicted, following)) < 1e-6
+    position = np.array([motion.value("LatLon", k) for k in (0, motion.length - 1)])
+    assert position[0] == pytest.approx(position[1], abs=1e-9)

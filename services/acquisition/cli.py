@@ -157,7 +157,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     )
     emulate.add_argument("--link", help="symlink to the pty (default in the temp directory)")
     emulate.add_argument("--path-file", help="write the symlink path to this file when ready")
-    emulate.add_argument("--scenario", choices=emulator.SCENARIOS, default="walk_rectangle")
+    emulate.add_argument("--scenario", choices=emulator.SCENARIOS, default=emulator.SCENARIOS[0])
     emulate.add_argument("--seed", type=int, default=0, help="noise and distortion seed")
     emulate.add_argument("--no-noise", action="store_true", help="exact sensor signals")
     emulate.add_argument("--baud", type=int, default=115200, help="the device's baud rate")

@@ -332,6 +332,6 @@ def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) 
         help="replay: wait up to S seconds for a subscriber before starting",
     )  # fmt: skip
     parser.add_argument(
-        "--scenario", choices=emulator.SCENARIOS, default="walk_rectangle",
+        "--scenario", choices=emulator.SCENARIOS, default=emulator.SCENARIOS[0],
         help="motion of the embedded emulator (--device emulate)",
     )  # fmt: skip
