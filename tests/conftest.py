@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import socket
@@ -71,3 +72,19 @@ def wait_until(predicate, timeout_s: float = 20.0, interval_s: float = 0.1):
         if value or time.monotonic() > deadline:
             return value
         time.sleep(interval_s)
+
+
+def status_entries(endpoint: str) -> list[dict]:
+    """What `magstep status --json` lists; empty while the bus is not reachable yet."""
+    out = subprocess.run(
+        magstep_command("status", "--connect", endpoint, "--json"),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    return json.loads(out.stdout) if out.returncode == 0 else []
+
+
+def services_up(endpoint: str) -> set[str]:
+    """Names of the services `magstep status` lists."""
+    return {entry["service"] for entry in status_entries(endpoint)}

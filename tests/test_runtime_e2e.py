@@ -9,22 +9,11 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, magstep_command, start_magstep, wait_until
+from conftest import free_port, magstep_command, start_magstep, status_entries, wait_until
 
 from common import bus, messages
 
 pytestmark = pytest.mark.e2e
-
-
-def status_entries(endpoint):
-    """What `magstep status --json` lists; empty while the bus is not reachable yet."""
-    out = subprocess.run(
-        magstep_command("status", "--connect", endpoint, "--json"),
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    return json.loads(out.stdout) if out.returncode == 0 else []
 
 
 def by_service(entries):
