@@ -169,3 +169,45 @@ def test_embedded_emulator_device(tmp_path, router_endpoint):
     finally:
         session.close()
         stop(acquire)
+
+
+def test_damaged_line_costs_only_damaged_samples(tmp_path, router_endpoint):
+    """`magstep emulate --corrupt --drop-bytes`: the service drops the damaged frames, counts
+    them, and every sample it publishes is exact; the gaps are the lost samples in status."""
+    link = tmp_path / "mti"
+    emulate = start_magstep(
+        "emulate", "--link", str(link), "--path-file", str(tmp_path / "path"), "--scenario",
+        "calibration", "--corrupt", "0.05", "--drop-bytes", "0.05", "--seed", "9",
+        log_path=tmp_path / "emulate.log",
+    )  # fmt: skip
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
+    collector = Collector()
+    session.declare_subscriber(keys.imu("magstep", "noisy"), collector.on_imu)
+    acquire = None
+    try:
+        assert wait_until((tmp_path / "path").exists, 20)
+        acquire = start_magstep(
+            "acquire", "--device", str(link), "--name", "noisy", "--connect", router_endpoint,
+            "--listen", f"tcp/127.0.0.1:{free_port()}", "--instance", "noisy",
+            log_path=tmp_path / "acquire.log",
+        )  # fmt: skip
+        assert wait_until(lambda: len(collector.counters()) >= 300, 60), (
+            tmp_path / "acquire.log"
+        ).read_text()
+        with collector.lock:
+            blocks = list(collector.imu)
+        counters = np.concatenate([b.counter for b in blocks])
+        gyr = np.concatenate([b.gyr for b in blocks])
+        motion = SimulatedMotion(MotionSettings(scenario="calibration", seed=9), 100)
+        expected = np.array([np.float32(motion.value("RateOfTurn", int(c))) for c in counters])
+        assert np.array_equal(gyr, expected.astype(np.float64))
+        gap = int(np.sum(np.diff(counters) - 1))
+        assert gap > 0
+        status = wait_until(lambda: query_status(session, "noisy"), 20)
+        assert status.counters["bad_frames"] > 0
+        assert status.counters["lost_samples"] >= gap
+    finally:
+        session.close()
+        if acquire is not None:
+            stop(acquire)
+        stop(emulate)
