@@ -33,6 +33,8 @@ import numpy as np
 from common.mt import commands, mtdata2, tables
 from common.mt.commands import OutputSetting
 from common.mt.frame import Frame, FrameParser, encode_frame
+from common.sim import rotation, scenarios, sensors
+from common.sim.trajectory import Trajectory, from_poses
 
 log = logging.getLogger("magstep.emulator")
 
@@ -50,8 +52,6 @@ laps back to it, and a turn in place to the starting heading (so that the loop j
 
 def _concatenate(*parts):
     """One trajectory of several that join (each starts where the previous ends, at rest)."""
-    from common.sim import rotation
-    from common.sim.trajectory import Trajectory
 
     def joined(name: str) -> np.ndarray:
         return np.concatenate([getattr(part, name) for part in parts])
@@ -75,8 +75,6 @@ def _concatenate(*parts):
 def _turn_in_place(rate_hz: float, from_yaw_rad: float, to_yaw_rad: float, at_enu: np.ndarray):
     """Standing flat at ``at_enu``, a smooth yaw turn (the shorter way) over 4 s, still 1 s
     before and after: brings a looped walk back to the heading it started with."""
-    from common.sim import rotation, trajectory
-
     still_s, turn_s = 1.0, 4.0
     count = round((2 * still_s + turn_s) * rate_hz)
     t = np.arange(count + 1) / rate_hz
@@ -87,14 +85,12 @@ def _turn_in_place(rate_hz: float, from_yaw_rad: float, to_yaw_rad: float, at_en
     quaternion = rotation.from_yaw_pitch_roll(yaw, np.zeros_like(yaw), np.zeros_like(yaw))
     position = np.broadcast_to(at_enu, (count + 1, 3)).copy()
     still = (t <= still_s) | (t >= still_s + turn_s)
-    return trajectory.from_poses(
+    return from_poses(
         rate_hz, position, np.zeros((count + 1, 3)), quaternion, still, "turn_in_place"
     )
 
 
-def _calibrate_and_walk(rate_hz: float):
-    from common.sim import rotation, scenarios
-
+def _calibrate_and_walk(rate_hz: float) -> Trajectory:
     calibration = scenarios.calibration_rotation(rate_hz=rate_hz)
     walk = scenarios.walk_rectangle(laps=2, rate_hz=rate_hz)
     end_yaw = float(rotation.heading(walk.quaternion[-1]))
@@ -201,7 +197,6 @@ class SimulatedMotion:
     """Per-packet values of every real-valued MTData2 quantity along a looped sim scenario."""
 
     def __init__(self, settings: MotionSettings, rate_hz: int) -> None:
-        from common.sim import scenarios, sensors
 
         self.settings = settings
         self.rate_hz = rate_hz
@@ -243,7 +238,6 @@ class SimulatedMotion:
         )  # fmt: skip
         delta_q = np.column_stack([np.cos(angle / 2), axis * np.sin(angle / 2)[:, None]])
         gravity = np.array([0.0, 0.0, -9.80665])
-        from common.sim import rotation
 
         free_acc = rotation.rotate(q, data.acc) + gravity
         self.length = len(trajectory)
