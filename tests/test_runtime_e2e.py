@@ -83,6 +83,50 @@ def test_services_meet_show_in_status_survive_bad_payloads_and_vanish_when_kille
         tap_out.close()
 
 
+def test_acquisition_feeds_another_service_and_a_killed_one_leaves_status(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    tap_out = open(tmp_path / "tap.out", "wb")  # noqa: SIM115
+    tap = subprocess.Popen(
+        magstep_command("tap", "--connect", endpoint, "magstep/dev/emu/imu"),
+        stdout=tap_out,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    acquisition = start_magstep(
+        "acquire", "--device", "emulate", "--name", "emu", "--connect", endpoint,
+        log_path=tmp_path / "acquire.log",
+    )  # fmt: skip
+    try:
+        assert wait_until(
+            lambda: {"router", "tap", "acquisition"} <= set(by_service(status_entries(endpoint))),
+            60,
+        ), "the three services did not appear in magstep status"
+
+        def printed():
+            return by_service(status_entries(endpoint))["tap"]["counters"].get("printed", 0)
+
+        assert wait_until(lambda: printed() >= 100, 60), "no imu from acquisition reached tap"
+        published = by_service(status_entries(endpoint))["acquisition"]["counters"]["published"]
+        assert published >= 100
+        os.killpg(acquisition.pid, signal.SIGKILL)
+        acquisition.wait(10)
+        gone = wait_until(lambda: "acquisition" not in by_service(status_entries(endpoint)), 10)
+        assert gone, "a SIGKILLed acquisition still shows in magstep status"
+        assert {"router", "tap"} <= set(by_service(status_entries(endpoint)))
+        tap_out.flush()
+        lines = [json.loads(x) for x in (tmp_path / "tap.out").read_text().splitlines()]
+        counters = [c for x in lines for c in x["counter"]]
+        assert len(counters) >= 100
+        assert counters == sorted(counters) and len(set(counters)) == len(counters)
+    finally:
+        for proc in (acquisition, tap, router):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(10)
+        tap_out.close()
+
+
 def test_sigterm_stops_a_service_cleanly(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "router.log"
