@@ -126,7 +126,7 @@ def test_magnetometer_is_normalised_to_the_factory_field():
     assert np.linalg.norm(field, axis=1) == pytest.approx(1.0, abs=1e-9)
     settings = MotionSettings(scenario="tumble", noise=False, seed=4)
     distorted = EmulatedMTi(settings, now=0.0).motion
-    true = np.array([distorted._real["MagneticFieldCorrected"][k] for k in range(0, 6000, 7)])
+    true = np.array([distorted.series("MagneticFieldCorrected")[k] for k in range(0, 6000, 7)])
     raw = np.array([distorted.value("MagneticField", k) for k in range(0, 6000, 7)])
     expected = true @ distorted.soft_iron.T + distorted.hard_iron_ut / settings.field_ut
     assert raw == pytest.approx(expected, abs=1e-9)
@@ -210,8 +210,8 @@ def test_default_scenario_joins_into_a_seamless_loop():
     from common.sim import rotation
 
     motion = emulator.SimulatedMotion(MotionSettings(noise=False), 100)
-    q = motion._real["Quaternion"]
-    gyr = motion._real["RateOfTurn"]
+    q = motion.series("Quaternion")
+    gyr = motion.series("RateOfTurn")
     predicted = rotation.multiply(q, rotation.exp(gyr / 100.0))
     following = np.roll(q, -1, axis=0)
     assert np.max(rotation.angle_between(predicted, following)) < 1e-6

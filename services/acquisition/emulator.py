@@ -197,7 +197,6 @@ class SimulatedMotion:
     """Per-packet values of every real-valued MTData2 quantity along a looped sim scenario."""
 
     def __init__(self, settings: MotionSettings, rate_hz: int) -> None:
-
         self.settings = settings
         self.rate_hz = rate_hz
         make = {
@@ -210,7 +209,7 @@ class SimulatedMotion:
         }
         if settings.scenario not in make:
             raise ValueError(f"unknown scenario {settings.scenario!r}; choose from {SCENARIOS}")
-        trajectory = make[settings.scenario]()
+        truth = make[settings.scenario]()
         rng = np.random.default_rng(settings.seed)
         hard_iron, soft_iron = sensors.random_distortion(rng)
         if settings.hard_iron_ut is not None:
@@ -228,25 +227,24 @@ class SimulatedMotion:
             noise_ut=0.05 if settings.noise else 0.0,
         )
         imu_model = sensors.ImuModel.mti_g710() if settings.noise else None
-        data = sensors.simulate(trajectory, imu=imu_model, mag=mag_model, seed=settings.seed)
+        data = sensors.simulate(truth, imu=imu_model, mag=mag_model, seed=settings.seed)
         dt = 1.0 / rate_hz
-        q = trajectory.quaternion
+        q = truth.quaternion
         angle = np.linalg.norm(data.gyr, axis=1) * dt
         axis = np.divide(
             data.gyr, np.linalg.norm(data.gyr, axis=1, keepdims=True), where=angle[:, None] > 0,
             out=np.zeros_like(data.gyr),
         )  # fmt: skip
         delta_q = np.column_stack([np.cos(angle / 2), axis * np.sin(angle / 2)[:, None]])
-        gravity = np.array([0.0, 0.0, -9.80665])
-
+        gravity = np.array([0.0, 0.0, -truth.gravity_m_s2])
         free_acc = rotation.rotate(q, data.acc) + gravity
-        self.length = len(trajectory)
-        latitude = ORIGIN_LAT_DEG + np.degrees(trajectory.position[:, 1] / EARTH_RADIUS_M)
+        self.length = len(truth)
+        latitude = ORIGIN_LAT_DEG + np.degrees(truth.position[:, 1] / EARTH_RADIUS_M)
         longitude = ORIGIN_LON_DEG + np.degrees(
-            trajectory.position[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
+            truth.position[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG)))
         )
         lat_lon = np.column_stack([latitude, longitude])
-        altitude = ORIGIN_ALTITUDE_M + trajectory.position[:, 2]
+        altitude = ORIGIN_ALTITUDE_M + truth.position[:, 2]
         self._real: dict[str, np.ndarray] = {
             "Acceleration": data.acc,
             "AccelerationHR": data.acc,
@@ -260,7 +258,7 @@ class SimulatedMotion:
             "EulerAngles": _euler_deg(q),
             "RotationMatrix": _rotation_matrix_rows(q),
             "FreeAcceleration": free_acc,
-            "VelocityXYZ": trajectory.velocity,
+            "VelocityXYZ": truth.velocity,
             "Temperature": np.full(self.length, 25.0),
             "AltitudeEllipsoid": altitude,
             "AltitudeMsl": altitude - GEOID_HEIGHT_M,
@@ -268,6 +266,10 @@ class SimulatedMotion:
             "PositionEcef": _ecef(lat_lon, altitude),
         }
         self._frames = {"VelocityXYZ", "FreeAcceleration"}
+
+    def series(self, name: str) -> np.ndarray:
+        """All samples of one quantity along the scenario (ENU), one row per packet."""
+        return self._real[name]
 
     def value(self, name: str, index: int, coordinates: int = mtdata2.ENU) -> Any:
         """Value of a real-valued item in the packet of counter ``index`` (packets since power-up;
