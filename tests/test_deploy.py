@@ -455,3 +455,39 @@ def test_acl_keeps_observers_from_publishing_and_everyone_inside_the_namespace(t
     assert inside == [b"raw from acquisition"], "the recorder (no put right) got its put through"
     assert outside == [], "a put outside the namespace was delivered"
     assert everything == [b"raw from acquisition"], "a subscription to ** saw more than it may"
+
+
+def test_acl_lets_everyone_read_fits_and_only_the_operator_control_sessions(tmp_path, processes):
+    users = users_file(tmp_path)
+    port = free_port()
+    processes.magstep(
+        "router",
+        "router",
+        "--config",
+        str(localise("router-acl.json5", tmp_path, port, users=users)),
+    )
+    observer_conf = client_as(tmp_path, port, "observer", "change-me-observer")
+    assert wait_until(lambda: "router" in services_listed(observer_conf), 120)
+    fits = "magstep/dev/d1/calibration"
+    control = "magstep/dev/d1/calibration/session"
+    with (
+        session_as(tmp_path, port, "calibration") as calibration,
+        session_as(tmp_path, port, "operator") as operator,
+        session_as(tmp_path, port, "observer") as observer,
+    ):
+        calibration.declare_queryable(fits, lambda q: q.reply(q.key_expr, b"fit v1"))
+        calibration.declare_queryable(control, lambda q: q.reply(q.key_expr, b"session started"))
+
+        def answers(session, selector):
+            return [r.ok.payload.to_bytes() for r in session.get(selector, timeout=10) if r.ok]
+
+        assert wait_until(lambda: answers(observer, fits) == [b"fit v1"], 120)
+        assert answers(operator, control) == [b"session started"]
+        # The observer's control query goes first on its session; once the fit query behind it
+        # is answered, an answer to the control query would already be there.
+        refused = observer.get(control, timeout=10)
+        assert [r.ok.payload.to_bytes() for r in observer.get(fits, timeout=10) if r.ok] == [
+            b"fit v1"
+        ]
+        late = [r.ok.payload.to_bytes() for r in refused if r.ok]
+        assert late == [], "an observer started a calibration session"
