@@ -68,7 +68,7 @@ def test_strapdown_turn_and_constant_acceleration():
     q = np.array([1.0, 0.0, 0.0, 0.0])
     R = np.empty((3, 3))
     a_n = np.empty(3)
-    scratch = np.empty(4)
+    scratch = np.empty(8)
     dt = 0.001
     for _ in range(1000):
         strapdown_step(pos, vel, q, np.array([0.0, 0.0, G + 1.0]), np.array([0, 0, math.pi / 2]),

@@ -224,7 +224,7 @@ class Navigator:
         self._sf = np.zeros(K.N_FSTATE)
         self._si = np.zeros(K.N_ISTATE, dtype=np.int64)
         self._P = np.zeros((15, 15))
-        self._M = np.zeros((15, 15))
+        self._M = np.zeros((K.N_WORK, 15, 15))
         self._ring = np.zeros((MAX_WINDOW, K.N_RING))
         self._out1 = np.zeros((1, K.N_OUT))
         self._nan3 = np.full((1, 3), np.nan)

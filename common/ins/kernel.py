@@ -147,6 +147,16 @@ COUNTER_NAMES = {
     "mag_invalid": I_MAG_INVALID,
 }
 
+# Work matrices (the caller's M, shape (N_WORK, 15, 15)), so the per-sample path allocates nothing.
+M_COV = 0  # F P intermediate
+M_GAIN = 1  # Kalman gain in [:, 0:3]
+M_SMALL = 2  # rotation [0:3, 0:3], skew [3:6, 0:3], S [6:9, 0:3], S⁻¹ [9:12, 0:3], P rows [12:15]
+M_VECTORS = 3  # rows: vectors of the sample step
+N_WORK = 4
+V_FB, V_WB, V_POS, V_VEL, V_Q, V_AN, V_SCRATCH, V_FN, V_RES, V_DX, V_DQ, V_QOUT, V_SAMPLE = range(
+    13
+)
+
 # Ring buffer columns: t, acc(3), gyr(3), mag(3), mag valid.
 R_T = 0
 R_ACC = 1
@@ -170,7 +180,7 @@ O_STATISTIC = 23
 N_OUT = 24
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def reset(prm, sf, si, P):
     """Empty state: nothing received, no attitude yet."""
     sf[:] = 0.0
@@ -183,7 +193,7 @@ def reset(prm, sf, si, P):
     si[I_HALF_WINDOW] = int(prm[P_HALF_WINDOW])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _window_statistic(prm, ring, first, last, W):
     """Detector statistic over ring samples first..last (absolute indices, inclusive)."""
     n = last - first + 1
@@ -224,7 +234,7 @@ def _window_statistic(prm, ring, first, last, W):
     return total / n
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _auto_threshold(prm, sf, statistic, dt):
     """Stance threshold from the gait cycle: a multiple of the quietest recent statistic.
 
@@ -248,10 +258,11 @@ def _auto_threshold(prm, sf, statistic, dt):
     return threshold
 
 
-@njit(cache=True)
-def _propagate_covariance(P, M, R, f_n, dt, prm):
+@njit(cache=True, error_model="numpy")
+def _propagate_covariance(P, work, R, f_n, dt, prm):
     """P ← F P Fᵀ + Q with F = I + A dt, using the block structure of A."""
-    c = np.empty((3, 3))
+    M = work[M_COV]
+    c = work[M_SMALL][3:6, 0:3]
     # Cv = -[f_n]x dt
     c[0, 0] = 0.0
     c[0, 1] = f_n[2] * dt
@@ -297,27 +308,30 @@ def _propagate_covariance(P, M, R, f_n, dt, prm):
         P[12 + i, 12 + i] += qbg
 
 
-@njit(cache=True)
-def _inject(sf, dx):
+@njit(cache=True, error_model="numpy")
+def _inject(sf, dx, work):
     """Add the estimated error to the nominal state; attitude error is global (left)."""
     for i in range(3):
         sf[S_POS + i] += dx[i]
         sf[S_VEL + i] += dx[3 + i]
         sf[S_ACC_BIAS + i] += dx[9 + i]
         sf[S_GYRO_BIAS + i] += dx[12 + i]
-    dq = np.empty(4)
-    q = sf[S_QUAT : S_QUAT + 4].copy()
-    out = np.empty(4)
+    vectors = work[M_VECTORS]
+    dq = vectors[V_DQ]
+    q = sf[S_QUAT : S_QUAT + 4]
+    out = vectors[V_QOUT]
     rotation_vector_to_quat(dx[6], dx[7], dx[8], dq)
     quat_multiply(dq, q, out)
     quat_normalize(out)
-    sf[S_QUAT : S_QUAT + 4] = out
+    for i in range(4):
+        sf[S_QUAT + i] = out[i]
 
 
-@njit(cache=True)
-def _update3(sf, P, base, residual, variance):
+@njit(cache=True, error_model="numpy")
+def _update3(sf, P, base, residual, variance, work):
     """Kalman update with a measurement of error states base..base+2 (H a selection)."""
-    s = np.empty((3, 3))
+    small = work[M_SMALL]
+    s = small[6:9, 0:3]
     for i in range(3):
         for j in range(3):
             s[i, j] = P[base + i, base + j]
@@ -326,7 +340,7 @@ def _update3(sf, P, base, residual, variance):
     d, e, f = s[1, 0], s[1, 1], s[1, 2]
     g, h, k = s[2, 0], s[2, 1], s[2, 2]
     det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g)
-    inv = np.empty((3, 3))
+    inv = small[9:12, 0:3]
     inv[0, 0] = (e * k - f * h) / det
     inv[0, 1] = (c * h - b * k) / det
     inv[0, 2] = (b * f - c * e) / det
@@ -336,16 +350,16 @@ def _update3(sf, P, base, residual, variance):
     inv[2, 0] = (d * h - e * g) / det
     inv[2, 1] = (b * g - a * h) / det
     inv[2, 2] = (a * e - b * d) / det
-    K = np.empty((15, 3))
+    K = work[M_GAIN]
     for i in range(15):
         for j in range(3):
             K[i, j] = (
                 P[i, base] * inv[0, j] + P[i, base + 1] * inv[1, j] + P[i, base + 2] * inv[2, j]
             )
-    dx = np.empty(15)
+    dx = work[M_VECTORS][V_DX]
     for i in range(15):
         dx[i] = K[i, 0] * residual[0] + K[i, 1] * residual[1] + K[i, 2] * residual[2]
-    rows = np.empty((3, 15))
+    rows = small[12:15, :]
     for i in range(3):
         for j in range(15):
             rows[i, j] = P[base + i, j]
@@ -354,11 +368,11 @@ def _update3(sf, P, base, residual, variance):
             v = P[i, j] - (K[i, 0] * rows[0, j] + K[i, 1] * rows[1, j] + K[i, 2] * rows[2, j])
             P[i, j] = v
             P[j, i] = v
-    _inject(sf, dx)
+    _inject(sf, dx, work)
 
 
-@njit(cache=True)
-def _update1(sf, P, index, residual, variance):
+@njit(cache=True, error_model="numpy")
+def _update1(sf, P, index, residual, variance, work):
     """Scalar Kalman update on error state `index`."""
     s = P[index, index] + variance
     K = np.empty(15)
@@ -371,16 +385,16 @@ def _update1(sf, P, index, residual, variance):
             P[i, j] = v
             P[j, i] = v
     dx = K * residual
-    _inject(sf, dx)
+    _inject(sf, dx, work)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _wrap(angle):
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True)
-def _mag_heading_update(prm, sf, si, P):
+@njit(cache=True, error_model="numpy")
+def _mag_heading_update(prm, sf, si, P, work):
     """Heading update from the mean body-frame field over the stance just ended.
 
     Gates: |m| against the expected magnitude, inclination of R m against the expected one, and
@@ -439,12 +453,12 @@ def _mag_heading_update(prm, sf, si, P):
     if gate_on and residual * residual > prm[P_MAG_GATE_CHI2] * (P[8, 8] + variance):
         si[I_MAG_REJ_HEADING] += 1
         return 0
-    _update1(sf, P, 8, residual, variance)
+    _update1(sf, P, 8, residual, variance, work)
     si[I_MAG_USED] += 1
     return 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _finish_alignment(prm, sf, si, P):
     """Attitude from the mean specific force (roll, pitch) and the mean field (yaw); P₀."""
     n = sf[S_ALIGN_N]
@@ -495,7 +509,7 @@ def _finish_alignment(prm, sf, si, P):
     si[I_PHASE] = 2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _write_output(sf, si, P, out, row, t, stance, heading_update, statistic):
     out[row, O_T] = t
     for i in range(3):
@@ -512,7 +526,7 @@ def _write_output(sf, si, P, out, row, t, stance, heading_update, statistic):
     out[row, O_STATISTIC] = statistic
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
     """Run the filter on one (delayed) sample whose detector statistic is known."""
     t = sample[R_T]
@@ -560,40 +574,40 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
 
     if prev_stance and not stance:
         if prm[P_MAG_ON] > 0.0:
-            heading_update = float(_mag_heading_update(prm, sf, si, P))
+            heading_update = float(_mag_heading_update(prm, sf, si, P, M))
         sf[S_STANCE_MAG : S_STANCE_MAG + 4] = 0.0
 
-    f_b = np.empty(3)
-    w_b = np.empty(3)
+    vectors = M[M_VECTORS]
+    f_b = vectors[V_FB]
+    w_b = vectors[V_WB]
     for i in range(3):
         f_b[i] = sample[R_ACC + i] - sf[S_ACC_BIAS + i]
         w_b[i] = sample[R_GYR + i] - sf[S_GYRO_BIAS + i]
-    pos = sf[S_POS : S_POS + 3].copy()
-    vel = sf[S_VEL : S_VEL + 3].copy()
-    q = sf[S_QUAT : S_QUAT + 4].copy()
-    R = np.empty((3, 3))
-    a_n = np.empty(3)
-    scratch = np.empty(4)
+    pos = sf[S_POS : S_POS + 3]
+    vel = sf[S_VEL : S_VEL + 3]
+    q = sf[S_QUAT : S_QUAT + 4]
+    R = M[M_SMALL][0:3, 0:3]
+    a_n = vectors[V_AN]
+    scratch = vectors[V_SCRATCH]
     x0, y0 = pos[0], pos[1]
     if dt > 0.0:
         strapdown_step(pos, vel, q, f_b, w_b, dt, prm[P_GRAVITY], R, a_n, scratch)
-        f_n = a_n.copy()
+        f_n = vectors[V_FN]
+        for i in range(3):
+            f_n[i] = a_n[i]
         f_n[2] += prm[P_GRAVITY]
-        sf[S_POS : S_POS + 3] = pos
-        sf[S_VEL : S_VEL + 3] = vel
-        sf[S_QUAT : S_QUAT + 4] = q
         _propagate_covariance(P, M, R, f_n, dt, prm)
 
     if stance:
-        residual = np.empty(3)
+        residual = vectors[V_RES]
         for i in range(3):
             residual[i] = -sf[S_VEL + i]
-        _update3(sf, P, 3, residual, prm[P_ZUPT_STD] ** 2)
+        _update3(sf, P, 3, residual, prm[P_ZUPT_STD] ** 2, M)
         si[I_ZUPTS] += 1
         if prm[P_ZARU_ON] > 0.0:
             for i in range(3):
                 residual[i] = sample[R_GYR + i] - sf[S_GYRO_BIAS + i]
-            _update3(sf, P, 12, residual, prm[P_ZARU_STD] ** 2)
+            _update3(sf, P, 12, residual, prm[P_ZARU_STD] ** 2, M)
         if mag_ok:
             for i in range(3):
                 sf[S_STANCE_MAG + i] += sample[R_MAG + i]
@@ -611,7 +625,7 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
     _write_output(sf, si, P, out, row, t, stance, heading_update, statistic)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _complete(prm, sf, si, P, M, ring, W, last_available, out, row):
     """Detector statistic for the next unprocessed sample and the filter step on it."""
     h = si[I_HALF_WINDOW]
@@ -619,12 +633,15 @@ def _complete(prm, sf, si, P, M, ring, W, last_available, out, row):
     first = max(c - h, si[I_PUSHED] - W, 0)
     last = min(c + h, last_available)
     statistic = _window_statistic(prm, ring, first, last, W)
-    sample = ring[c % W].copy()
+    sample = M[M_VECTORS][V_SAMPLE]
+    r = c % W
+    for i in range(N_RING):
+        sample[i] = ring[r, i]
     _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row)
     si[I_PROCESSED] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def process(prm, sf, si, P, M, ring, t, acc, gyr, mag, out):
     """Consume samples t (n,), acc (n,3) m/s², gyr (n,3) rad/s, mag (n,3) (NaN rows: none).
 
@@ -704,7 +721,7 @@ def process(prm, sf, si, P, M, ring, t, acc, gyr, mag, out):
     return rows
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def flush(prm, sf, si, P, M, ring, out):
     """Complete the samples still waiting for their window (end of data); returns rows written."""
     W = ring.shape[0]

@@ -22,7 +22,7 @@ def normal_gravity_m_s2(latitude_deg: float, height_m: float = 0.0) -> float:
     return g0 - 3.086e-6 * height_m
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def quat_multiply(p: np.ndarray, q: np.ndarray, out: np.ndarray) -> None:
     """out = p ⊗ q (Hamilton product)."""
     pw, px, py, pz = p[0], p[1], p[2], p[3]
@@ -33,7 +33,7 @@ def quat_multiply(p: np.ndarray, q: np.ndarray, out: np.ndarray) -> None:
     out[3] = pw * qz + px * qy - py * qx + pz * qw
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def quat_to_matrix(q: np.ndarray, R: np.ndarray) -> None:
     """R (3×3) of the unit quaternion q, body→ENU."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -48,7 +48,7 @@ def quat_to_matrix(q: np.ndarray, R: np.ndarray) -> None:
     R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def quat_normalize(q: np.ndarray) -> None:
     """Normalise q in place, with a non-negative scalar part."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
@@ -58,7 +58,7 @@ def quat_normalize(q: np.ndarray) -> None:
         q[i] /= n
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rotation_vector_to_quat(rx: float, ry: float, rz: float, out: np.ndarray) -> None:
     """Quaternion exp(θ/2) of the rotation vector θ = [rx, ry, rz] (rad)."""
     angle = math.sqrt(rx * rx + ry * ry + rz * rz)
@@ -75,7 +75,7 @@ def rotation_vector_to_quat(rx: float, ry: float, rz: float, out: np.ndarray) ->
     out[3] = rz * s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def euler_zyx_to_quat(roll: float, pitch: float, yaw: float, out: np.ndarray) -> None:
     """Quaternion of R = Rz(yaw) Ry(pitch) Rx(roll) (rad)."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
@@ -88,14 +88,14 @@ def euler_zyx_to_quat(roll: float, pitch: float, yaw: float, out: np.ndarray) ->
     quat_normalize(out)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def yaw_of_quat(q: np.ndarray) -> float:
     """ENU yaw (rad) of the body x axis: atan2(R[1,0], R[0,0])."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return math.atan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (y * y + z * z))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def strapdown_step(
     position: np.ndarray,
     velocity: np.ndarray,
@@ -106,25 +106,25 @@ def strapdown_step(
     gravity_m_s2: float,
     R_mid: np.ndarray,
     a_n: np.ndarray,
-    scratch4: np.ndarray,
+    scratch: np.ndarray,
 ) -> None:
-    """One mechanisation step over dt (s), in place.
+    """One mechanisation step over dt (s), in place; scratch holds 8 values.
 
     Attitude: q ← q ⊗ exp(ω dt / 2); acceleration a_n = R(q_mid) f_b + g_n with q_mid the attitude
     half way through the step; v ← v + a_n dt; p ← p + v dt + a_n dt²/2. R_mid and a_n are left
     holding the values used (the error-state transition needs them).
     """
-    half = np.empty(4)
+    half = scratch[4:8]
     rotation_vector_to_quat(
         0.5 * angular_rate_b[0] * dt,
         0.5 * angular_rate_b[1] * dt,
         0.5 * angular_rate_b[2] * dt,
-        scratch4,
+        scratch,
     )
-    quat_multiply(q, scratch4, half)
+    quat_multiply(q, scratch, half)
     quat_normalize(half)
     quat_to_matrix(half, R_mid)
-    quat_multiply(half, scratch4, q)
+    quat_multiply(half, scratch, q)
     quat_normalize(q)
     for i in range(3):
         a_n[i] = (
