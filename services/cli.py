@@ -34,7 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     """Parse arguments and run the chosen sub-command; its return value is the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * args.verbose if args.verbose else logging.INFO
+    quiet = getattr(args, "quiet_logging", False)
+    level = logging.INFO if not quiet else logging.WARNING
+    if args.verbose:
+        level = max(logging.DEBUG, level - 10 * args.verbose)
     logging.basicConfig(
         level=level, format="%(asctime)s %(levelname)s %(name)s %(message)s", stream=sys.stderr
     )

@@ -98,7 +98,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     p.add_argument("key", nargs="?", default="magstep/**", help="key expression")
     p.add_argument("--count", type=int, default=0, help="stop after this many messages")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
-    p.set_defaults(func=run_tap)
+    p.set_defaults(func=run_tap, quiet_logging=True)
 
     p = commands.add_parser("pose", help="print live poses")
     add_service_arguments(p)
@@ -106,4 +106,4 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     p.add_argument("--follow", "-f", action="store_true", help="print every pose as it comes")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
     p.add_argument("--timeout", type=float, default=5.0, help="without --follow: seconds to wait")
-    p.set_defaults(func=run_pose)
+    p.set_defaults(func=run_pose, quiet_logging=True)
