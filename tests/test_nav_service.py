@@ -132,11 +132,24 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
                     return any(p.t_device[-1] >= data.t[-60] for p in poses)
 
             assert wait_until(done, 90), (tmp_path / "nav.log").read_text()
+
+            def status():
+                replies = list(session.get("magstep/status/navigation/*", timeout=10.0))
+                for reply in replies:
+                    if reply.ok:
+                        return messages.decode(reply.ok.payload.to_bytes(), "status")
+                return None
+
+            answer = wait_until(status, 30)
+            assert answer is not None
     finally:
         for proc in (nav, router):
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGTERM)
                 proc.wait(10)
+    device = answer.details["devices"]["foot2"]
+    assert device["mag_used"] >= 5 and device["heading_from_mag"] and device["mag_aided"]
+    assert answer.counters["poses"] > 100 and answer.counters["devices"] == 1
     with lock:
         merged = messages.concatenate(poses)
         aided = [p.mag_aided for p in poses]
