@@ -129,7 +129,9 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     nav.set_defaults(func=_navigate)
 
     rep = reports.add_parser("nav", help="trajectory PNG: ZUPT only, raw and calibrated mag, truth")
-    rep.add_argument("file", metavar="FILE", help="foot CSV (with mx,my,mz for the mag tracks)")
+    rep.add_argument(
+        "file", metavar="FILE", help="foot CSV (mx,my,mz for the mag tracks), MT log or MCAP"
+    )
     rep.add_argument("--out", metavar="PNG", help="output path (default FILE stem + .nav.png)")
     rep.add_argument("--truth", metavar="CSV", help="truth t,x,y (default NAME.truth.csv)")
     rep.add_argument("--calibration", metavar="JSON", help="a fit from `magstep calib fit --json`")

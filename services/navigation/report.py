@@ -18,7 +18,7 @@ import numpy as np
 
 from common.ins.evaluation import rigid_align_2d, track_errors
 from common.ins.filter import navigate
-from services.navigation.files import InputError, read_foot_csv, read_truth
+from services.navigation.files import InputError, read_recording_file, read_truth
 
 
 def _calibrated(args, recording) -> tuple[np.ndarray | None, dict, str]:
@@ -56,7 +56,7 @@ def write_report(args: argparse.Namespace) -> int:
     from services.navigation.cli import params_from_args
 
     try:
-        recording = read_foot_csv(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
+        recording = read_recording_file(args.file, acc_unit=args.acc_unit, gyro_unit=args.gyro_unit)
         base = params_from_args(args, mag=False)
         tracks: list[tuple[str, object]] = [
             ("INS/ZUPT", navigate(recording.t, recording.acc, recording.gyr, None, base))
