@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import signal
 import socket
 import subprocess
 import sys
@@ -62,6 +63,28 @@ def start_magstep(*args: str, log_path: pathlib.Path | None = None) -> subproces
         stderr=err,
         start_new_session=True,
     )
+
+
+def run_magstep(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+    """Run `magstep ARGS` to completion from the project root, capturing text output."""
+    return subprocess.run(
+        magstep_command(*args),
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+
+
+def stop_process(process: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM a process group started by start_magstep; SIGKILL it after ``grace_s``."""
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=5)
 
 
 def wait_until(predicate, timeout_s: float = 20.0, interval_s: float = 0.1):

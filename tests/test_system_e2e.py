@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import subprocess
 import threading
 
@@ -18,11 +16,11 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import (
-    PROJECT_ROOT,
     free_port,
-    magstep_command,
+    run_magstep,
     services_up,
     start_magstep,
+    stop_process,
     wait_until,
 )
 
@@ -36,20 +34,7 @@ RATE_HZ = 100
 
 
 def calib(endpoint: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("calib", *args, "--connect", endpoint),
-        cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-
-
-def stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=5)
+    return run_magstep("calib", *args, "--connect", endpoint)
 
 
 def acquire(endpoint: str, scenario: str, log_path) -> subprocess.Popen:
@@ -104,7 +89,7 @@ def test_emulated_walk_through_every_service_matches_the_truth(tmp_path, router_
         stopped = calib(ep, "stop", "--dev", DEV, "--json")
         assert stopped.returncode == 0, stopped.stderr
         assert json.loads(stopped.stdout)["result"]["accepted"]
-        stop(device)
+        stop_process(device)
 
         session.declare_subscriber(keys.pose("magstep", DEV), on_pose)
         session.declare_subscriber(keys.imu("magstep", DEV), on_imu)
@@ -125,7 +110,7 @@ def test_emulated_walk_through_every_service_matches_the_truth(tmp_path, router_
             return max(pose_counters(), default=-1) >= n + RATE_HZ
 
         assert wait_until(walked, 120, 0.5), (tmp_path / "acquire-walk.log").read_text()[-2000:]
-        stop(device)
+        stop_process(device)
         with lock:
             rows = [
                 (counters[round(t * 1e4)], p, i)
@@ -163,5 +148,5 @@ def test_emulated_walk_through_every_service_matches_the_truth(tmp_path, router_
         assert updates > 0
     finally:
         for process in (device, navigation, calibration):
-            stop(process)
+            stop_process(process)
         session.close()
