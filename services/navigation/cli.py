@@ -16,7 +16,12 @@ def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--detector", choices=("shoe", "angular_rate", "moving_variance"), default="shoe"
     )
-    group.add_argument("--threshold", type=float, help="stance detector threshold (fixed)")
+    group.add_argument(
+        "--threshold",
+        type=float,
+        help="stance threshold: the floor of the gait-adaptive one, or with --fixed-threshold "
+        "the only one (default 3e4, on the SHOE scale)",
+    )
     group.add_argument("--fixed-threshold", action="store_true", help="no gait-adaptive threshold")
     group.add_argument("--field-ut", type=float, help="expected field magnitude (mag units)")
     group.add_argument("--inclination-deg", type=float, default=0.0)
