@@ -112,20 +112,22 @@ def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):
         t_device = np.concatenate([b.t_device for b in imu_blocks])
         assert np.all(np.diff(t_device) > 0)
 
-        last_before = int(counters[-1])
+        before = wait_until(lambda: query_status(session, "e2e"), 20)
+        assert before is not None and before.details["device_id"] == DEVICE
+        lost_before = before.counters.get("lost_samples", 0)
+        last_before = int(collector.counters()[-1])
         os.kill(emulate.pid, signal.SIGUSR1)
         resumed = wait_until(lambda: collector.counters()[-1] > last_before + 300, 60)
         assert resumed, (tmp_path / "acquire.log").read_text()
+        status = wait_until(lambda: query_status(session, "e2e"), 20)
+        assert status is not None
         counters = collector.counters()
-        steps = np.diff(counters)
+        steps = np.diff(counters[counters >= last_before])
         assert np.all(steps >= 1)
         gap = int(np.sum(steps - 1))
         assert gap >= 100
-        status = wait_until(lambda: query_status(session, "e2e"), 20)
-        assert status is not None
         assert status.counters.get("reconnects", 0) >= 1
-        assert status.counters.get("lost_samples", 0) == gap
-        assert status.details["device_id"] == DEVICE
+        assert status.counters.get("lost_samples", 0) - lost_before == gap
     finally:
         session.close()
         if acquire is not None:
