@@ -27,6 +27,15 @@ DEFAULT_RENDEZVOUS = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 
+
+class BusConfigError(ValueError):
+    """A zenoh configuration that cannot be used: missing or unreadable file, bad mode or key."""
+
+
+class BusUnavailable(RuntimeError):
+    """The session could not be opened (e.g. a client whose router is not reachable)."""
+
+
 # Streams whose loss is not acceptable: publishers block rather than drop (the recorder and the
 # calibration collect them); anything else (status, control) may drop under congestion.
 BLOCKING_STREAMS = ("imu", "mag/raw", "mag/corrected", "pose")
@@ -49,11 +58,14 @@ def make_config(
     if mode is None and not config_file:
         mode = "peer"
     if mode is not None and mode not in MODES:
-        raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
+        raise BusConfigError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
     if config_file:
         if not os.path.exists(config_file):
-            raise FileNotFoundError(f"zenoh config file not found: {config_file}")
-        conf = zenoh.Config.from_file(config_file)
+            raise BusConfigError(f"zenoh config file not found: {config_file}")
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except Exception as exc:  # zenoh.ZError, or OSError for an unreadable file
+            raise BusConfigError(f"zenoh config file {config_file} is not usable: {exc}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -63,10 +75,13 @@ def make_config(
         listen = {"router": [DEFAULT_RENDEZVOUS], "client": []}.get(mode, [DEFAULT_LISTEN])
     if connect is None and not config_file:
         connect = [] if mode == "router" else [DEFAULT_RENDEZVOUS]
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect is not None:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    try:
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    except zenoh.ZError as exc:
+        raise BusConfigError(f"bad endpoint in {listen or []} / {connect or []}: {exc}") from None
     if timestamps:
         conf.insert_json5("timestamping/enabled", "true")
     return conf
@@ -109,6 +124,28 @@ def config_from_args(args: argparse.Namespace, default_mode: str = "peer") -> ze
         connect=args.connect,
         config_file=args.zenoh_config,
     )
+
+
+def endpoints(conf: zenoh.Config, which: str = "connect") -> list[str]:
+    """The ``connect`` or ``listen`` endpoints a Config holds (for messages)."""
+    try:
+        value = json.loads(conf.get_json(f"{which}/endpoints"))
+    except Exception:
+        return []
+    if isinstance(value, dict):  # per-mode form: {router: [...], peer: [...], client: [...]}
+        return sorted({e for v in value.values() for e in (v or [])})
+    return list(value or [])
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """zenoh.open, with BusUnavailable naming the endpoints when it cannot open."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BusUnavailable(
+            f"cannot open the zenoh session (connect {endpoints(conf)}, listen "
+            f"{endpoints(conf, 'listen')}): {exc}; is `magstep router` or `magstep up` running?"
+        ) from None
 
 
 def congestion_for(key: str) -> zenoh.CongestionControl:

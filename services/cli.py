@@ -7,6 +7,8 @@ import importlib
 import logging
 import sys
 
+from common import bus, keys
+
 SERVICE_CLIS = (
     "services.status",
     "services.watch",
@@ -41,7 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=level, format="%(asctime)s %(levelname)s %(name)s %(message)s", stream=sys.stderr
     )
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (bus.BusConfigError, keys.KeyNameError) as exc:
+        print(f"magstep {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except bus.BusUnavailable as exc:
+        print(f"magstep {args.command}: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -140,7 +140,7 @@ class Service:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self._on_signal)
             signal.signal(signal.SIGTERM, self._on_signal)
-        self.session = zenoh.open(self._config)
+        self.session = bus.open_session(self._config)
         self._declared.append(
             self.session.declare_queryable(
                 keys.status(self.namespace, self.name, self.instance), self._answer_status

@@ -94,14 +94,10 @@ def format_table(entries: list[dict]) -> str:
 def run_status(args: argparse.Namespace) -> int:
     conf = bus.config_from_args(args, default_mode="client")
     try:
-        with zenoh.open(conf) as session:
+        with bus.open_session(conf) as session:
             entries = collect_status(session, args.namespace, args.timeout)
-    except zenoh.ZError as exc:
-        print(
-            f"magstep status: cannot reach the bus at {args.connect or [bus.DEFAULT_RENDEZVOUS]} "
-            f"({exc}); is `magstep router` or `magstep up` running?",
-            file=sys.stderr,
-        )
+    except bus.BusUnavailable as exc:
+        print(f"magstep status: cannot reach the bus: {exc}", file=sys.stderr)
         return 1
     if args.json:
         print(json.dumps(entries, indent=None))

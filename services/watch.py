@@ -33,6 +33,8 @@ def run_tap(args: argparse.Namespace) -> int:
 
     def on_message(key: str, message: messages.Message) -> None:
         with lock:
+            if printed.is_set():
+                return
             print(json.dumps({"key": key, **_jsonable(message)}), flush=True)
             service.count("printed")
             if args.count and service.counters().get("printed", 0) >= args.count:

@@ -33,11 +33,6 @@ NEEDS_OPENSSL = pytest.mark.skipif(
 )
 
 _copies = itertools.count()
-UNCLEAR_CONFIG_ERRORS = pytest.mark.xfail(
-    strict=True,
-    reason="a broken or missing --config file ends `magstep` in a traceback "
-    "(common.bus.make_config lets zenoh.ZError / FileNotFoundError out uncaught)",
-)
 
 # What a deployment edits, and what a test on this machine puts instead.
 PLACEHOLDERS = {
@@ -195,7 +190,6 @@ def test_the_expected_set_of_configs_exists():
     ],
     ids=["not-json5", "unknown-key"],
 )
-@UNCLEAR_CONFIG_ERRORS
 def test_a_broken_config_is_refused_by_magstep_with_a_message_naming_it(text, tmp_path):
     broken = tmp_path / "broken.json5"
     broken.write_text(text)
@@ -204,7 +198,6 @@ def test_a_broken_config_is_refused_by_magstep_with_a_message_naming_it(text, tm
     assert "broken.json5" in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 
-@UNCLEAR_CONFIG_ERRORS
 def test_a_missing_config_is_refused_by_magstep_with_a_message_naming_it(tmp_path):
     out = run_status(tmp_path / "absent.json5")
     assert out.returncode != 0

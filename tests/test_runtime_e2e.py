@@ -153,3 +153,25 @@ def test_status_says_when_the_bus_is_unreachable_or_empty():
         out = status()
     assert out.returncode == 0
     assert "no magstep service is up" in out.stdout
+
+
+def test_a_service_without_its_router_says_so_without_a_traceback():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = subprocess.run(
+        magstep_command("tap", "--mode", "client", "--connect", endpoint, "--duration", "1"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 1
+    assert "cannot open the zenoh session" in out.stderr and endpoint in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_bad_names_and_modes_are_refused_with_a_clear_message():
+    out = subprocess.run(
+        magstep_command("status", "--namespace", "a/b"), capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 2
+    assert "namespace 'a/b' contains a slash" in out.stderr
+    assert "Traceback" not in out.stderr
