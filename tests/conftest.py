@@ -111,3 +111,19 @@ def status_entries(endpoint: str) -> list[dict]:
 def services_up(endpoint: str) -> set[str]:
     """Names of the services `magstep status` lists."""
     return {entry["service"] for entry in status_entries(endpoint)}
+
+
+def run_calib(endpoint: str, *args: str) -> subprocess.CompletedProcess:
+    """Run `magstep calib ARGS --connect ENDPOINT` to completion (a client of the service)."""
+    return run_magstep("calib", *args, "--connect", endpoint)
+
+
+def served_history(endpoint: str, device: str, timeout_s: float) -> list[dict] | bool:
+    """The fits `magstep calib get --history` prints for a device, once the service answers;
+    False when it did not answer within ``timeout_s``."""
+
+    def history() -> list[dict] | bool:
+        result = run_calib(endpoint, "get", "--dev", device, "--history")
+        return result.returncode == 0 and json.loads(result.stdout)
+
+    return wait_until(history, timeout_s, 0.5)

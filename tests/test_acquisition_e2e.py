@@ -14,7 +14,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, wait_until
+from conftest import free_port, start_magstep, stop_process, wait_until
 
 from common import bus, keys, messages
 from services.acquisition.emulator import MotionSettings, SimulatedMotion
@@ -46,16 +46,6 @@ class Collector:
         if not blocks:
             return np.zeros(0, dtype=np.int64)
         return np.concatenate([b.counter for b in blocks])
-
-
-def stop(process) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=10)
-        except Exception:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=5)
 
 
 def query_status(session: zenoh.Session, instance: str) -> messages.Status | None:
@@ -131,8 +121,8 @@ def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):
     finally:
         session.close()
         if acquire is not None:
-            stop(acquire)
-        stop(emulate)
+            stop_process(acquire)
+        stop_process(emulate)
 
 
 def test_embedded_emulator_device(tmp_path, router_endpoint):
@@ -170,7 +160,7 @@ def test_embedded_emulator_device(tmp_path, router_endpoint):
         assert status.details["output"][4].startswith("DeltaV|Float32|ENU@200")
     finally:
         session.close()
-        stop(acquire)
+        stop_process(acquire)
 
 
 def test_damaged_line_costs_only_damaged_samples(tmp_path, router_endpoint):
@@ -211,5 +201,5 @@ def test_damaged_line_costs_only_damaged_samples(tmp_path, router_endpoint):
     finally:
         session.close()
         if acquire is not None:
-            stop(acquire)
-        stop(emulate)
+            stop_process(acquire)
+        stop_process(emulate)

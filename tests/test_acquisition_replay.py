@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
 import threading
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import PROJECT_ROOT, free_port, magstep_command, shared_data_path
+from conftest import free_port, run_magstep, shared_data_path, wait_until
 
 from common import bus, keys, messages
 from common.mt.frame import FrameParser
@@ -81,10 +80,7 @@ def test_bad_csv_is_a_clear_error(tmp_path, text, message):
 def test_missing_replay_file(tmp_path):
     with pytest.raises(ReplayError, match="not found"):
         open_replay(str(tmp_path / "none.bin"))
-    result = subprocess.run(
-        magstep_command("acquire", "--device", f"replay:{tmp_path / 'none.bin'}"),
-        cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
+    result = run_magstep("acquire", "--device", f"replay:{tmp_path / 'none.bin'}", timeout_s=60)
     assert result.returncode == 2 and "not found" in result.stderr
 
 
@@ -102,17 +98,12 @@ def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
     session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
     try:
         session.declare_subscriber(keys.imu("magstep", "cap1"), on_imu)
-        result = subprocess.run(
-            magstep_command(
-                "acquire", "--device", f"replay:{path}", "--name", "cap1", "--fast",
-                "--block", "25", "--exit-after-replay", "--wait-subscriber", "20",
-                "--connect", router_endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
-            ),
-            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120, check=False,
+        result = run_magstep(
+            "acquire", "--device", f"replay:{path}", "--name", "cap1", "--fast",
+            "--block", "25", "--exit-after-replay", "--wait-subscriber", "20",
+            "--connect", router_endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
         )  # fmt: skip
         assert result.returncode == 0, result.stderr
-        from conftest import wait_until
-
         assert wait_until(lambda: sum(len(b) for b in received) >= 96, 20), result.stderr
     finally:
         session.close()
@@ -140,8 +131,5 @@ def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
     ],
 )
 def test_bad_arguments_are_clear_errors(argv, message):
-    result = subprocess.run(
-        magstep_command(*argv), cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60,
-        check=False,
-    )  # fmt: skip
+    result = run_magstep(*argv, timeout_s=60)
     assert result.returncode == 2 and message in result.stderr

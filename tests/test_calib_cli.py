@@ -7,19 +7,13 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, magstep_command, shared_data_path
+from conftest import run_magstep, shared_data_path
 
 from common.calibration import synthetic as syn
 
 
 def run_fit(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("calib", "fit", *args),
-        cwd=PROJECT_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    return run_magstep("calib", "fit", *args)
 
 
 def write_csv(path, header: str, rows: np.ndarray, preamble: str = "") -> None:

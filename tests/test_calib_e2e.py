@@ -10,13 +10,19 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import threading
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import PROJECT_ROOT, free_port, magstep_command, start_magstep, wait_until
+from conftest import (
+    free_port,
+    run_calib,
+    served_history,
+    start_magstep,
+    stop_process,
+    wait_until,
+)
 
 from common import bus, keys, messages
 from services.acquisition.emulator import MotionSettings, SimulatedMotion
@@ -25,26 +31,6 @@ pytestmark = pytest.mark.e2e
 
 DEV = "emu"
 FIELD_UT = 50.0
-
-
-def calib(endpoint: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("calib", *args, "--connect", endpoint),
-        cwd=PROJECT_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
-def stop_process(process) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=5)
 
 
 def test_emulated_mti_session_store_serve_and_sigkill(tmp_path, router_endpoint):
@@ -76,20 +62,20 @@ def test_emulated_mti_session_store_serve_and_sigkill(tmp_path, router_endpoint)
     session.declare_subscriber(keys.mag_corrected("magstep", DEV), on_corrected)
     try:
         assert wait_until(
-            lambda: calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 60, 0.5
+            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 60, 0.5
         ), (tmp_path / "serve.log").read_text()
-        started = calib(router_endpoint, "start", "--dev", DEV, "--field-ut", str(FIELD_UT))
+        started = run_calib(router_endpoint, "start", "--dev", DEV, "--field-ut", str(FIELD_UT))
         assert started.returncode == 0, started.stderr
 
         def enough():
-            result = calib(router_endpoint, "status", "--dev", DEV, "--json")
+            result = run_calib(router_endpoint, "status", "--dev", DEV, "--json")
             answer = json.loads(result.stdout) if result.returncode == 0 else {}
             return answer.get("samples", 0) >= 2500 and answer.get("coverage", 0) >= 0.6 and answer
 
         status = wait_until(enough, 120, 1.0)
         assert status, (tmp_path / "acquire.log").read_text()[-2000:]
         assert status["imu_samples"] >= 2500
-        stopped = calib(router_endpoint, "stop", "--dev", DEV, "--json")
+        stopped = run_calib(router_endpoint, "stop", "--dev", DEV, "--json")
         assert stopped.returncode == 0, stopped.stderr
         result = json.loads(stopped.stdout)["result"]
         assert result["accepted"] and result["version"] == 1
@@ -111,7 +97,7 @@ def test_emulated_mti_session_store_serve_and_sigkill(tmp_path, router_endpoint)
         np.testing.assert_allclose(
             np.linalg.norm(block.magnetic_field, axis=1), FIELD_UT, rtol=0.03
         )
-        served = calib(router_endpoint, "get", "--dev", DEV, "--history")
+        served = run_calib(router_endpoint, "get", "--dev", DEV, "--history")
         assert served.returncode == 0, served.stderr
         history = json.loads(served.stdout)
         assert [h["version"] for h in history] == [1]
@@ -119,14 +105,7 @@ def test_emulated_mti_session_store_serve_and_sigkill(tmp_path, router_endpoint)
         os.killpg(service.pid, signal.SIGKILL)
         service.wait(timeout=10)
         service = serve()
-        again = wait_until(
-            lambda: (
-                (r := calib(router_endpoint, "get", "--dev", DEV, "--history")).returncode == 0
-                and json.loads(r.stdout)
-            ),
-            60,
-            0.5,
-        )
+        again = served_history(router_endpoint, DEV, 60)
         assert again == history
         with lock:
             count = len(corrected)

@@ -6,7 +6,7 @@ import json
 import subprocess
 
 import numpy as np
-from conftest import PROJECT_ROOT, magstep_command
+from conftest import run_magstep
 
 from common.calibration import synthetic as syn
 
@@ -14,9 +14,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command(*args), cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=180
-    )
+    return run_magstep(*args, timeout_s=180)
 
 
 def sample_file(tmp_path, rotations="full") -> str:

@@ -9,14 +9,20 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import threading
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import PROJECT_ROOT, free_port, magstep_command, start_magstep, wait_until
+from conftest import (
+    free_port,
+    run_calib,
+    served_history,
+    start_magstep,
+    stop_process,
+    wait_until,
+)
 
 from common import bus, keys, messages
 from common.calibration import synthetic as syn
@@ -79,18 +85,8 @@ class Corrected:
             return self.blocks[-1]
 
 
-def calib(endpoint: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("calib", *args, "--connect", endpoint),
-        cwd=PROJECT_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
 def status(endpoint: str) -> dict:
-    result = calib(endpoint, "status", "--dev", DEV, "--json")
+    result = run_calib(endpoint, "status", "--dev", DEV, "--json")
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout)
 
@@ -103,16 +99,6 @@ def collect(endpoint: str, samples: int) -> dict:
     )
     assert answer, status(endpoint)
     return answer
-
-
-def stop_process(process) -> None:
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=5)
 
 
 def test_sessions_store_serve_apply_and_survive_sigkill(tmp_path, router_endpoint):
@@ -139,70 +125,64 @@ def test_sessions_store_serve_apply_and_survive_sigkill(tmp_path, router_endpoin
     try:
         # the service answers, with no fit yet
         assert wait_until(
-            lambda: calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
+            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
         ), (tmp_path / "serve.log").read_text()
-        none = calib(router_endpoint, "get", "--dev", DEV)
+        none = run_calib(router_endpoint, "get", "--dev", DEV)
         assert none.returncode != 0 and "no active calibration" in none.stderr
         feeder.thread.start()
 
         # session 1: full rotation, accepted
-        started = calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50")
+        started = run_calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50")
         assert started.returncode == 0, started.stderr
         assert "collecting" in started.stdout
         first = collect(router_endpoint, 3000)
-        bar = calib(router_endpoint, "status", "--dev", DEV)
+        bar = run_calib(router_endpoint, "status", "--dev", DEV)
         assert "coverage [" in bar.stdout and "█" in bar.stdout
         assert first["coverage"] > 0.9 and first["imu_samples"] >= 3000
-        stopped = calib(router_endpoint, "stop", "--dev", DEV)
+        stopped = run_calib(router_endpoint, "stop", "--dev", DEV)
         assert stopped.returncode == 0, stopped.stderr
         assert "version 1" in stopped.stdout
         assert wait_until(lambda: corrected.latest_version() == 1, 30)
         block = corrected.last()
         assert block.unit == "uT"
         np.testing.assert_allclose(np.linalg.norm(block.magnetic_field, axis=1), 50.0, atol=1.5)
-        active = json.loads(calib(router_endpoint, "get", "--dev", DEV, "--json").stdout)
+        active = json.loads(run_calib(router_endpoint, "get", "--dev", DEV, "--json").stdout)
         assert active["version"] == 1 and active["active"]
         assert np.linalg.norm(np.array(active["hard_iron"]) - b) < 0.1
 
         # session 2: rotation about one axis only, refused; version 1 stays active
         feeder.current = "planar"
         time.sleep(0.5)
-        calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50")
+        run_calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50")
         collect(router_endpoint, 1000)
-        refused = calib(router_endpoint, "stop", "--dev", DEV)
+        refused = run_calib(router_endpoint, "stop", "--dev", DEV)
         assert refused.returncode == 12
         assert "one axis" in refused.stderr and "unchanged" in refused.stderr
         assert (
-            json.loads(calib(router_endpoint, "get", "--dev", DEV, "--json").stdout)["version"] == 1
+            json.loads(run_calib(router_endpoint, "get", "--dev", DEV, "--json").stdout)["version"]
+            == 1
         )
 
         # session 3: accepted again; mag/corrected switches to version 2 without a restart
         feeder.current = "full"
         time.sleep(0.5)
-        calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50", "--method", "ml")
+        run_calib(router_endpoint, "start", "--dev", DEV, "--field-ut", "50", "--method", "ml")
         collect(router_endpoint, 3000)
-        assert calib(router_endpoint, "stop", "--dev", DEV).returncode == 0
+        assert run_calib(router_endpoint, "stop", "--dev", DEV).returncode == 0
         assert wait_until(lambda: corrected.latest_version() == 2, 30)
-        history = json.loads(calib(router_endpoint, "get", "--dev", DEV, "--history").stdout)
+        history = json.loads(run_calib(router_endpoint, "get", "--dev", DEV, "--history").stdout)
         assert [h["version"] for h in history] == [2, 1]
         assert [h["active"] for h in history] == [True, False]
-        one = json.loads(calib(router_endpoint, "get", "--dev", DEV, "--version", "1").stdout)
+        one = json.loads(run_calib(router_endpoint, "get", "--dev", DEV, "--version", "1").stdout)
         assert one["version"] == 1 and not one["active"]
-        missing = calib(router_endpoint, "get", "--dev", DEV, "--version", "9")
+        missing = run_calib(router_endpoint, "get", "--dev", DEV, "--version", "9")
         assert missing.returncode != 0 and "no calibration version 9" in missing.stderr
 
         # SIGKILL and restart: the same fits are served, corrected output resumes with version 2
         os.killpg(service.pid, signal.SIGKILL)
         service.wait(timeout=10)
         service = serve()
-        again = wait_until(
-            lambda: (
-                (r := calib(router_endpoint, "get", "--dev", DEV, "--history")).returncode == 0
-                and json.loads(r.stdout)
-            ),
-            30,
-            0.5,
-        )
+        again = served_history(router_endpoint, DEV, 30)
         assert again == history
         count = len(corrected.blocks)
         assert wait_until(lambda: len(corrected.blocks) > count + 5, 30)
@@ -210,13 +190,13 @@ def test_sessions_store_serve_apply_and_survive_sigkill(tmp_path, router_endpoin
 
         # export over the bus, import into another device with activation
         out = tmp_path / "fits.json"
-        exported = calib(router_endpoint, "export", "--dev", DEV, "--out", str(out))
+        exported = run_calib(router_endpoint, "export", "--dev", DEV, "--out", str(out))
         assert exported.returncode == 0, exported.stderr
         assert [e["version"] for e in json.loads(out.read_text())] == [1, 2]
-        imported = calib(router_endpoint, "import", str(out), "--dev", "other", "--activate")
+        imported = run_calib(router_endpoint, "import", str(out), "--dev", "other", "--activate")
         assert imported.returncode == 0, imported.stderr
         assert "[1, 2]" in imported.stdout
-        other = json.loads(calib(router_endpoint, "get", "--dev", "other", "--json").stdout)
+        other = json.loads(run_calib(router_endpoint, "get", "--dev", "other", "--json").stdout)
         assert other["version"] == 2 and other["hard_iron"] == history[0]["hard_iron"]
     finally:
         feeder.stopped.set()
@@ -233,15 +213,15 @@ def test_bad_session_requests(tmp_path, router_endpoint):
     session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
     try:
         assert wait_until(
-            lambda: calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
+            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
         ), (tmp_path / "serve.log").read_text()
-        no_session = calib(router_endpoint, "stop", "--dev", DEV)
+        no_session = run_calib(router_endpoint, "stop", "--dev", DEV)
         assert no_session.returncode != 0 and "start one first" in no_session.stderr
-        bad_name = calib(router_endpoint, "get", "--dev", "a*b")
+        bad_name = run_calib(router_endpoint, "get", "--dev", "a*b")
         assert bad_name.returncode != 0
         bad_file = tmp_path / "bad.json"
         bad_file.write_text('[{"hard_iron": [1]}]')
-        refused = calib(router_endpoint, "import", str(bad_file), "--dev", DEV)
+        refused = run_calib(router_endpoint, "import", str(bad_file), "--dev", DEV)
         assert refused.returncode != 0 and "entry 0" in refused.stderr
         # malformed payloads on the data keys are counted and skipped
         raw = bus.declare_publisher(session, keys.mag_raw("magstep", DEV))
@@ -257,7 +237,7 @@ def test_bad_session_requests(tmp_path, router_endpoint):
             return False
 
         assert wait_until(rejected, 30, 0.5)
-        assert calib(router_endpoint, "status", "--dev", DEV).returncode == 0  # still serving
+        assert run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0  # still serving
     finally:
         stop_process(service)
         session.close()

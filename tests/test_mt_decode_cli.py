@@ -6,7 +6,7 @@ import json
 import subprocess
 
 import pytest
-from conftest import PROJECT_ROOT, magstep_command, shared_data_path
+from conftest import run_magstep, shared_data_path
 from mt_golden import read_output_golden
 
 from common.mt.frame import encode_frame
@@ -14,14 +14,7 @@ from common.mt.mtdata2 import encode_mtdata2, xdi
 
 
 def run_decode(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("mt", "decode", *args),
-        cwd=PROJECT_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    return run_magstep("mt", "decode", *args)
 
 
 @pytest.mark.data
