@@ -27,6 +27,7 @@ from common.calibration.inertial import polar
 from common.calibration.quality import coverage, sphere_bins
 from common.calibration.refine import refine_maximum_likelihood
 from common.calibration.subsets import fit_on_subsets
+from common.sim.sensors import earth_field_enu
 
 B = 50.0
 
@@ -38,6 +39,21 @@ def unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
 
 def hard_iron_error(cal: Calibration, truth: np.ndarray) -> float:
     return float(np.linalg.norm(cal.hard_iron - truth))
+
+
+def check_tilted_set(mag: np.ndarray, acc: np.ndarray, hard_iron: np.ndarray, label: str) -> None:
+    """Tilts ≤ 40°: auto picks the accelerometer method, within 0.5 µT of the true hard iron,
+    while the magnetometer-only paper fit is off by more than 1 µT."""
+    with_acc = calibrate(mag, acc, given_field(B), method="auto")
+    paper = calibrate(mag, field=given_field(B), method="paper")
+    print(
+        f"{label}: accel {hard_iron_error(with_acc, hard_iron):.3f} uT, "
+        f"paper {hard_iron_error(paper, hard_iron):.3f} uT, "
+        f"coverage {with_acc.quality['coverage']}"
+    )
+    assert with_acc.method == "accel"
+    assert hard_iron_error(with_acc, hard_iron) <= 0.5
+    assert hard_iron_error(paper, hard_iron) > 1.0
 
 
 # --- the constrained fit, step by step -------------------------------------------------------
@@ -160,7 +176,7 @@ def test_full_rotation_meets_the_targets(seed):
     cal = calibrate(data.mag, field=given_field(B), method="ml")
     error = hard_iron_error(cal, b)
     # expected radial residual: the raw noise seen through the true correction F⁻¹
-    h_b = data.rotations_bn @ syn.field_enu(B, data.inclination_deg, 3.0)
+    h_b = data.rotations_bn @ earth_field_enu(B, data.inclination_deg, 3.0)
     radial_gain = np.linalg.norm((h_b / B) @ np.linalg.inv(f), axis=1)
     expected_rms = 0.3 * float(np.sqrt(np.mean(radial_gain**2)))
     print(
@@ -177,15 +193,7 @@ def test_tilted_rotation_with_accelerometer_meets_the_target(seed):
     rng = np.random.default_rng(seed)
     b, f = syn.random_distortion(rng, 40.0, 0.2)
     data = syn.synthetic_set(syn.tilted_rotations(rng, 3000, 40.0), rng, b, f, noise_ut=0.3)
-    with_acc = calibrate(data.mag, data.acc, given_field(B), method="auto")
-    paper = calibrate(data.mag, field=given_field(B), method="paper")
-    print(
-        f"tilts <= 40 deg seed={seed}: accel {hard_iron_error(with_acc, b):.3f} uT, "
-        f"paper {hard_iron_error(paper, b):.3f} uT, coverage {with_acc.quality['coverage']}"
-    )
-    assert with_acc.method == "accel"
-    assert hard_iron_error(with_acc, b) <= 0.5
-    assert hard_iron_error(paper, b) > 1.0
+    check_tilted_set(data.mag, data.acc, b, f"tilts <= 40 deg seed={seed}")
 
 
 def test_accelerometer_method_recovers_the_misalignment():
@@ -374,15 +382,7 @@ def test_simulator_tilted_rotation_with_accelerometer(seed):
         seed=seed,
     )
     assert len(data.mag) == 3000
-    with_acc = calibrate(data.mag, data.acc, given_field(B), method="auto")
-    paper = calibrate(data.mag, field=given_field(B), method="paper")
-    print(
-        f"simulator tilts seed={seed}: accel {hard_iron_error(with_acc, b):.3f} uT, "
-        f"paper {hard_iron_error(paper, b):.3f} uT"
-    )
-    assert with_acc.method == "accel"
-    assert hard_iron_error(with_acc, b) <= 0.5
-    assert hard_iron_error(paper, b) > 1.0
+    check_tilted_set(data.mag, data.acc, b, f"simulator tilts seed={seed}")
 
 
 def test_auto_without_accelerometer_on_partial_rotations_keeps_the_constrained_fit():

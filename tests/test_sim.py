@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from common.calibration.quality import coverage
 from common.sim import (
     Disturbance,
     Gait,
@@ -55,20 +56,6 @@ def integrate(signals_gyr, signals_acc, truth):
         truth.gravity_m_s2,
     )
     return position[:-1], velocity[:-1], quaternion[:-1]
-
-
-def fibonacci_sphere(count: int) -> np.ndarray:
-    index = np.arange(count) + 0.5
-    z = 1.0 - 2.0 * index / count
-    azimuth = math.pi * (1.0 + math.sqrt(5.0)) * index
-    radius = np.sqrt(1.0 - z**2)
-    return np.stack([radius * np.cos(azimuth), radius * np.sin(azimuth), z], axis=1)
-
-
-def bins_hit(directions: np.ndarray, count: int = 100) -> float:
-    centres = fibonacci_sphere(count)
-    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    return len(np.unique(np.argmax(unit @ centres.T, axis=1))) / count
 
 
 def stance_positions(trajectory) -> np.ndarray:
@@ -238,9 +225,9 @@ def test_tumble_covers_the_sphere():
     truth = tumble(duration_s=60.0, rate_hz=100.0, seed=0)
     gravity_in_body = truth.specific_force
     field_in_body = simulate(truth, mag=MagnetometerModel()).mag
-    assert bins_hit(gravity_in_body) > 0.8
-    assert bins_hit(field_in_body) > 0.8
-    assert bins_hit(walk_straight().specific_force) < 0.2
+    assert coverage(gravity_in_body) > 0.8
+    assert coverage(field_in_body) > 0.8
+    assert coverage(walk_straight().specific_force) < 0.2
     assert truth.stance[0] and truth.stance[-1]
 
 
@@ -262,7 +249,7 @@ def test_tilted_rotation_stays_within_the_tilt_and_turns_in_yaw():
     assert turned[-1] - turned[0] == pytest.approx(6 * math.pi, abs=1e-9)
     assert np.all(truth.position == 0.0)
     assert tilt_deg[0] < 1e-6 and tilt_deg[-1] < 1e-6
-    assert bins_hit(simulate(truth, mag=MagnetometerModel()).mag) < 0.8
+    assert coverage(simulate(truth, mag=MagnetometerModel()).mag) < 0.8
 
 
 # --- magnetometer -------------------------------------------------------------------------------

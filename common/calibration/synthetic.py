@@ -10,7 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRAVITY_M_S2 = 9.80665
+from common.sim import rotation
+from common.sim.sensors import earth_field_enu
+from common.sim.trajectory import STANDARD_GRAVITY_M_S2
 
 
 @dataclass(frozen=True)
@@ -27,12 +29,6 @@ class SyntheticSet:
     noise_ut: float
 
 
-def field_enu(field_ut: float, inclination_deg: float, declination_deg: float) -> np.ndarray:
-    """h_n = B [cos I sin D, cos I cos D, −sin I]."""
-    i, d = np.radians(inclination_deg), np.radians(declination_deg)
-    return field_ut * np.array([np.cos(i) * np.sin(d), np.cos(i) * np.cos(d), -np.sin(i)])
-
-
 def random_distortion(
     rng: np.random.Generator, hard_iron_max_ut: float = 40.0, soft_iron_max: float = 0.2
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -43,24 +39,13 @@ def random_distortion(
 
 
 def _axis_angle(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n, 3, 3) of unit axes (n, 3) by angles (n,) (Rodrigues)."""
-    k = np.zeros((len(axes), 3, 3))
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axes[:, 2], axes[:, 1], -axes[:, 0]
-    k = k - np.transpose(k, (0, 2, 1))
-    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
+    """Rotation matrices (n, 3, 3) of unit axes (n, 3) by angles (n,)."""
+    return rotation.to_matrix(rotation.from_axis_angle(axes, angles))
 
 
 def full_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
-    """n attitudes R_bn uniformly distributed over SO(3)."""
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1)[:, None]
-    w, x, y, z = q.T
-    r = np.empty((n, 3, 3))
-    r[:, 0] = np.column_stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)))
-    r[:, 1] = np.column_stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)))
-    r[:, 2] = np.column_stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
-    return r
+    """n attitudes R_bn uniformly distributed over SO(3) (normalised Gaussian quaternions)."""
+    return rotation.to_matrix(rotation.normalize(rng.normal(size=(n, 4))))
 
 
 def tilted_rotations(rng: np.random.Generator, n: int, max_tilt_deg: float = 40.0) -> np.ndarray:
@@ -96,11 +81,11 @@ def synthetic_set(
 
     `misalignment` (3×3 rotation) maps the magnetometer frame to the accelerometer frame.
     """
-    h_n = field_enu(field_ut, inclination_deg, declination_deg)
+    h_n = earth_field_enu(field_ut, inclination_deg, declination_deg)
     h_b = rotations_bn @ h_n
     n = len(rotations_bn)
     mag = h_b @ soft_iron.T + hard_iron + rng.normal(0, noise_ut, (n, 3))
-    up_b = rotations_bn @ np.array([0.0, 0.0, GRAVITY_M_S2])
+    up_b = rotations_bn @ np.array([0.0, 0.0, STANDARD_GRAVITY_M_S2])
     if misalignment is not None:
         up_b = up_b @ misalignment.T
     acc = up_b + rng.normal(0, acc_noise_m_s2, (n, 3))

@@ -81,6 +81,19 @@ def _sample_times(duration_s: float, rate_hz: float) -> np.ndarray:
     return np.arange(count + 1) / rate_hz
 
 
+def _warped_times(
+    duration: float, rate: float, still: float, ramp: float, duration_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample times over `duration` s and the motion time w(t), dw/dt of `_time_warp`: still
+    for `still` s at both ends, ramps of `ramp` s. ValueError (naming the given `duration_s`)
+    when the duration cannot hold both still spans and both ramps."""
+    if duration < 2.0 * (still + ramp):
+        raise ValueError(f"duration_s must be at least 2 * (still_s + ramp_s), got {duration_s!r}")
+    t = _sample_times(duration, rate)
+    warp, warp_rate = _time_warp(t, still, duration - still, ramp)
+    return t, warp, warp_rate
+
+
 def _still_position(count: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros((count, 3)), np.zeros((count, 3))
 
@@ -145,11 +158,8 @@ def tumble(
     spin = _positive("angular_rate_rad_s", angular_rate_rad_s)
     amplitude = _finite("translation_m", translation_m, low=0.0)
     heading = math.radians(_finite("initial_heading_deg", initial_heading_deg))
-    if duration < 2.0 * (still + ramp):
-        raise ValueError(f"duration_s must be at least 2 * (still_s + ramp_s), got {duration_s!r}")
+    t, warp, warp_rate = _warped_times(duration, rate, still, ramp, duration_s)
     rng = np.random.default_rng(seed)
-    t = _sample_times(duration, rate)
-    warp, warp_rate = _time_warp(t, still, duration - still, ramp)
 
     frequency = rng.uniform(0.03, 0.25, size=(6, 3))
     phase = rng.uniform(0.0, 2.0 * math.pi, size=(6, 3))
@@ -194,10 +204,7 @@ def tilted_rotation(
     still = _finite("still_s", still_s, low=0.0)
     ramp = _positive("ramp_s", ramp_s)
     heading = math.radians(_finite("initial_heading_deg", initial_heading_deg))
-    if duration < 2.0 * (still + ramp):
-        raise ValueError(f"duration_s must be at least 2 * (still_s + ramp_s), got {duration_s!r}")
-    t = _sample_times(duration, rate)
-    warp, warp_rate = _time_warp(t, still, duration - still, ramp)
+    t, warp, warp_rate = _warped_times(duration, rate, still, ramp, duration_s)
     motion_span = warp[-1]
     cycles = max(1, round(motion_span / period))
     tilt = max_tilt * np.sin(math.pi * cycles * warp / motion_span) ** 2

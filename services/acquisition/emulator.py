@@ -34,7 +34,7 @@ from common.mt import commands, mtdata2, tables
 from common.mt.commands import OutputSetting
 from common.mt.frame import Frame, FrameParser, encode_frame
 from common.sim import rotation, scenarios, sensors
-from common.sim.trajectory import Trajectory, from_poses
+from common.sim.trajectory import Trajectory, from_poses, gravity_enu
 
 log = logging.getLogger("magstep.emulator")
 
@@ -138,19 +138,6 @@ def _euler_deg(q: np.ndarray) -> np.ndarray:
     return np.column_stack([roll, pitch, yaw])
 
 
-def _rotation_matrix_rows(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.T
-    r = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=1,
-    )  # fmt: skip
-    return r
-
-
 ORIGIN_LAT_DEG, ORIGIN_LON_DEG, ORIGIN_ALTITUDE_M, GEOID_HEIGHT_M = 52.0, 5.0, 45.0, 43.0
 """Where the emulated device stands at the scenario's origin (WGS-84 degrees, metres)."""
 EARTH_RADIUS_M = 6_371_000.0
@@ -230,14 +217,7 @@ class SimulatedMotion:
         data = sensors.simulate(truth, imu=imu_model, mag=mag_model, seed=settings.seed)
         dt = 1.0 / rate_hz
         q = truth.quaternion
-        angle = np.linalg.norm(data.gyr, axis=1) * dt
-        axis = np.divide(
-            data.gyr, np.linalg.norm(data.gyr, axis=1, keepdims=True), where=angle[:, None] > 0,
-            out=np.zeros_like(data.gyr),
-        )  # fmt: skip
-        delta_q = np.column_stack([np.cos(angle / 2), axis * np.sin(angle / 2)[:, None]])
-        gravity = np.array([0.0, 0.0, -truth.gravity_m_s2])
-        free_acc = rotation.rotate(q, data.acc) + gravity
+        free_acc = rotation.rotate(q, data.acc) + gravity_enu(truth.gravity_m_s2)
         self.length = len(truth)
         latitude = ORIGIN_LAT_DEG + np.degrees(truth.position[:, 1] / EARTH_RADIUS_M)
         longitude = ORIGIN_LON_DEG + np.degrees(
@@ -253,10 +233,10 @@ class SimulatedMotion:
             "MagneticField": data.mag / settings.field_ut,
             "MagneticFieldCorrected": data.mag_true / settings.field_ut,
             "DeltaV": data.acc * dt,
-            "DeltaQ": delta_q,
+            "DeltaQ": rotation.exp(data.gyr * dt),
             "Quaternion": q,
             "EulerAngles": _euler_deg(q),
-            "RotationMatrix": _rotation_matrix_rows(q),
+            "RotationMatrix": rotation.to_matrix(q).reshape(-1, 9),
             "FreeAcceleration": free_acc,
             "VelocityXYZ": truth.velocity,
             "Temperature": np.full(self.length, 25.0),

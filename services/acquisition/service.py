@@ -47,6 +47,26 @@ def validate_rate(rate_hz: int, maximum: int, what: str) -> int:
     return rate_hz
 
 
+def _time_columns(device: str, samples: list[Sample]) -> dict[str, object]:
+    """Device, device time, unwrapped counter and host time: the columns every block carries."""
+    return {
+        "device": device,
+        "t_device": np.array([s.t_device for s in samples]),
+        "counter": np.array([s.counter for s in samples], dtype=np.int64),
+        "t_host": np.array([s.t_host for s in samples]),
+    }
+
+
+def _optional_column(
+    samples: list[Sample], name: str, dtype: type | None = None
+) -> np.ndarray | None:
+    """The column of an optional sample field, or None unless every sample has it."""
+    values = [getattr(s, name) for s in samples]
+    if any(v is None for v in values):
+        return None
+    return np.array(values, dtype=dtype)
+
+
 def blocks(
     device: str, samples: list[Sample]
 ) -> tuple[messages.ImuBlock | None, messages.MagBlock | None]:
@@ -56,28 +76,16 @@ def blocks(
     imu = mag = None
     if inertial:
         imu = messages.ImuBlock(
-            device=device,
-            t_device=np.array([s.t_device for s in inertial]),
-            counter=np.array([s.counter for s in inertial], dtype=np.int64),
-            t_host=np.array([s.t_host for s in inertial]),
+            **_time_columns(device, inertial),
             acc=np.array([s.acc for s in inertial]),
             gyr=np.array([s.gyr for s in inertial]),
-            delta_v=np.array([s.delta_v for s in inertial])
-            if all(s.delta_v is not None for s in inertial)
-            else None,
-            delta_q=np.array([s.delta_q for s in inertial])
-            if all(s.delta_q is not None for s in inertial)
-            else None,
-            status=np.array([s.status for s in inertial], dtype=np.int64)
-            if all(s.status is not None for s in inertial)
-            else None,
+            delta_v=_optional_column(inertial, "delta_v"),
+            delta_q=_optional_column(inertial, "delta_q"),
+            status=_optional_column(inertial, "status", np.int64),
         )
     if magnetic:
         mag = messages.MagBlock(
-            device=device,
-            t_device=np.array([s.t_device for s in magnetic]),
-            counter=np.array([s.counter for s in magnetic], dtype=np.int64),
-            t_host=np.array([s.t_host for s in magnetic]),
+            **_time_columns(device, magnetic),
             magnetic_field=np.array([s.mag for s in magnetic]),
             unit="normalised",
         )
