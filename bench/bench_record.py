@@ -33,10 +33,11 @@ import msgpack  # noqa: E402
 
 NAMESPACE = "benchrec"
 KEY = f"{NAMESPACE}/dev/bench/imu"
-RSS_BOUND_MIB = 200.0
+RSS_BOUND_MIB = 320.0
 """Stated bound on the recorder's resident memory, whatever the run length: interpreter, zenoh and
-numpy (about 60-80 MiB), the bounded sample queue (4096 samples), one open chunk (1 MiB) and its
-compressed copy."""
+numpy (85-115 MiB idle), the bounded sample queue (256 samples, each of which may hold a zenoh
+receive buffer of up to 64 KiB alive: 16 MiB), the open chunk (1 MiB) and its compressed copy,
+zenoh's own link buffers and allocator slack (measured, not derived)."""
 
 
 def imu_payload(counter: int, t: float) -> bytes:
@@ -247,6 +248,10 @@ def main() -> int:
         else f"throughput: {rate:,.0f} msg/s WITH LOSS"
     )
     print(f"ratio to baseline: {rate / base:.2f}")
+    if samples:
+        tenth = max(1, len(samples) // 10)
+        trace = ", ".join(f"{t:.0f}s {rss:.0f}" for t, rss in samples[::tenth])
+        print(f"recorder RSS MiB over the run: {trace}")
     if steady:
         third = max(1, len(steady) // 3)
         print(

@@ -205,6 +205,12 @@ def test_record_replay_record_gives_identical_payloads_in_order(tmp_path, router
 
             recorded = only_file(tmp_path / "first")
             assert bus_payloads(recorded) == sent
+            kept_raw = [
+                (m.topic, m.data)
+                for m in mcapio.RecordingReader(recorded).messages()
+                if m.schema_name == "magstep.raw"
+            ]
+            assert kept_raw == [(k, p) for k, p in sent if p in MALFORMED]
 
             second = start_recorder(tmp_path, router, "second")
             procs.append(second)
@@ -245,13 +251,17 @@ def test_record_replay_record_gives_identical_payloads_in_order(tmp_path, router
 
 
 def test_sigkill_then_recover_keeps_everything_in_closed_chunks(tmp_path, router):
-    recorder = start_recorder(tmp_path, router, "killed", "--chunk-seconds", "0.3")
+    recorder = start_recorder(
+        tmp_path, router, "killed", "--chunk-seconds", "0.3", "--keys", f"{NS}/dev/*/imu"
+    )
     try:
         with zenoh.open(bus_config(router)) as session:
             assert wait_until(lambda: recorder_status(session, "killed"), 30)
             key = keys.imu(NS, DEV)
             pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             wait_matching(pub)
+            other = session.declare_publisher(keys.mag_raw(NS, DEV))
+            other.put(mag_block(0))
             sent = [imu_block(i, 1) for i in range(3000)]
             for payload in sent[:2000]:
                 pub.put(payload)
@@ -276,6 +286,7 @@ def test_sigkill_then_recover_keeps_everything_in_closed_chunks(tmp_path, router
 
     truncated = mcapio.RecordingReader(path)
     kept = [m.data for m in truncated.messages()]
+    assert {c.topic for c in truncated.result.channels.values()} == {keys.imu(NS, DEV)}
     assert not truncated.result.complete
     out = tmp_path / "recovered.mcap"
     result = subprocess.run(
@@ -300,6 +311,8 @@ def test_record_refuses_bad_arguments(tmp_path):
     for args, expected in (
         (["record"], "--out DIR is required"),
         (["record", "--out", str(tmp_path), "--namespace", "bad/ns"], "slash"),
+        (["record", "--out", str(tmp_path), "--keys", "a//b"], "magstep record:"),
+        (["replay", str(tmp_path / "x.mcap"), "--rate", "fast"], "positive number or 'max'"),
         (["record", "recover", str(tmp_path / "missing.mcap")], "no such file"),
         (["replay", str(tmp_path / "missing.mcap")], "no such file"),
         (["export", str(tmp_path / "missing.mcap"), "--csv", str(tmp_path)], "no such file"),

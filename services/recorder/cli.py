@@ -76,7 +76,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
         "--queue",
         type=_positive_int,
         default=4096,
-        help="samples held before publishers are made to wait (default 512)",
+        help="samples held before publishers are made to wait (default 256)",
     )
     record.add_argument("--fsync", action="store_true", help="fsync every closed chunk")
     add_service_arguments(record)
@@ -121,12 +121,14 @@ def _record(args: argparse.Namespace) -> int:
     if args.out is None:
         print("magstep record: --out DIR is required", file=sys.stderr)
         return 2
+    import zenoh
+
     try:
         rec = Service(service.SERVICE_NAME, args)
-    except (ValueError, FileNotFoundError) as exc:
+        key_expr = str(zenoh.KeyExpr(args.keys or keys.everything(rec.namespace)))
+    except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
         print(f"magstep record: {exc}", file=sys.stderr)
         return 2
-    key_expr = args.keys or keys.everything(rec.namespace)
     return service.run(
         rec,
         args.out,

@@ -31,7 +31,7 @@ from services.runtime import Service
 log = logging.getLogger("magstep.recorder")
 
 SERVICE_NAME = "recorder"
-DEFAULT_QUEUE = 512
+DEFAULT_QUEUE = 256
 TICK_SECONDS = 0.1
 
 
