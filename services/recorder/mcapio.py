@@ -414,12 +414,13 @@ class RecordingWriter:
             if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
                 self._close_chunk()
 
-    def tick(self) -> None:
-        """Close the open chunk if old enough, and the file if it is; call about every 0.1 s."""
+    def tick(self, slack_s: float = 0.0) -> None:
+        """Close the open chunk if it is due within ``slack_s`` (the caller's tick interval, so
+        no chunk outlives ``chunk_seconds``), and the file if it is due."""
         with self._lock:
             if self._file is None:
                 return
-            now = time.monotonic()
+            now = time.monotonic() + slack_s
             if now >= self._file_deadline:
                 self._finish_file()
             elif self._file.pending_messages and now >= self._chunk_deadline:

@@ -83,7 +83,7 @@ class Recorder:
     def _tick(self) -> None:
         while not self.service.stopping.wait(TICK_SECONDS):
             try:
-                self.writer.tick()
+                self.writer.tick(TICK_SECONDS)
             except Exception:
                 log.exception("chunk_close_failed")
             self.publish_counters()
