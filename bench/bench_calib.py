@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ FIELD = 50.0
 TARGETS_MS = {("paper k=4", 10_000): 5.0, ("ml", 10_000): 100.0}
 
 
-def best_ms(func, budget_s: float = 1.0, max_runs: int = 20) -> float:
+def best_ms(func: Callable[[], object], budget_s: float = 1.0, max_runs: int = 20) -> float:
     """Minimum wall time over repeated runs (at least 2, until the budget is spent)."""
     times = []
     start = time.perf_counter()

@@ -13,6 +13,7 @@ import random
 import struct
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -111,7 +112,7 @@ def baseline(stream: bytes) -> int:
     return count
 
 
-def measure(function, stream: bytes, repeats: int = 3) -> float:
+def measure(function: Callable[[bytes], int], stream: bytes, repeats: int = 3) -> float:
     """Frames per second of CPU time of this process (one core), best of ``repeats``."""
     best = float("inf")
     for _ in range(repeats):

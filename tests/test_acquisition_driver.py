@@ -10,10 +10,11 @@ import pytest
 from conftest import wait_until
 
 from common.mt import commands, mtdata2, tables
+from common.mt.frame import Frame, encode_frame
 from common.mt.mtdata2 import MTData2Decoder
 from common.mt.samples import SampleAssembler
 from services.acquisition import emulator
-from services.acquisition.driver import DeviceNotResponding, MTDriver, port_url
+from services.acquisition.driver import DeviceNotResponding, MalformedReply, MTDriver, port_url
 
 
 class RunningEmulator:
@@ -191,3 +192,26 @@ def test_no_device_on_a_loop_url_is_a_clear_error():
             driver.connect()
     finally:
         driver.close()
+
+
+class ShortDeviceIdMTi(emulator.EmulatedMTi):
+    """An MTi whose DeviceID reply is three bytes long."""
+
+    def handle(self, frame: Frame, now: float) -> list[bytes]:
+        if frame.mid == tables.mid("ReqDID"):
+            return [encode_frame(tables.mid("DeviceID"), b"\x07\x70\x05")]
+        return super().handle(frame, now)
+
+
+def test_malformed_reply_is_a_clear_connection_error(tmp_path):
+    link = str(tmp_path / "mti")
+    device = ShortDeviceIdMTi(emulator.MotionSettings(scenario="calibration", noise=False))
+    running = RunningEmulator(link, device)
+    driver = MTDriver(link)
+    try:
+        with pytest.raises(MalformedReply, match="malformed DeviceID from .*: .*3 bytes") as error:
+            driver.connect()
+        assert isinstance(error.value, ConnectionError)  # the service reconnects, not dies
+    finally:
+        driver.close()
+        running.close()

@@ -127,6 +127,7 @@ def test_acquire_replays_a_capture_onto_the_bus(router_endpoint):
         (["acquire", "--device", "emulate", "--output", "Foo@100"], "unknown data identifier"),
         (["acquire", "--device", "emulate", "--output", "Acceleration@3"], "must divide 2000"),
         (["emulate", "--device-id", "xyz"], "invalid literal"),
+        (["emulate", "--device-id", "xyz"], "--device-id 'xyz' is not hexadecimal"),
         (["emulate", "--device-id", "1FFFFFFFF"], "32 bits"),
     ],
 )

@@ -158,7 +158,12 @@ def test_bad_arguments(tmp_path, full_set):
     binary = tmp_path / "binary.csv"
     binary.write_bytes(b"\x00\x01\x02\xff\xfe" * 10)
     garbage = run_fit(str(binary))
-    assert garbage.returncode == 2
+    assert garbage.returncode == 2 and "not a text file" in garbage.stderr
+    corrupt_log = tmp_path / "corrupt.bin"
+    corrupt_log.write_bytes(b"\xfa\xff\x36\x05" + bytes(range(200)) * 3)
+    corrupt = run_fit(str(corrupt_log))
+    assert corrupt.returncode == 2
+    assert "no MTData2 frame with MagneticField" in corrupt.stderr
 
 
 def write_recording(tmp_path, data, device="rec1", with_imu=True):

@@ -258,6 +258,25 @@ def test_calibration_dict_round_trip_and_bad_dicts():
             Calibration.from_dict(bad)
 
 
+def test_malformed_sample_arrays_are_clear_errors():
+    rng = np.random.default_rng(20)
+    with pytest.raises(ValueError, match=r"must be \(n, 3\), got shape \(200, 2\)"):
+        calibrate(rng.normal(size=(200, 2)))
+    mag = unit_vectors(rng, 200) * 40
+    with pytest.raises(ValueError, match=r"accelerometer shape \(199, 3\) differs"):
+        calibrate(mag, np.ones((199, 3)))
+
+
+def test_too_few_samples_at_rest_for_the_accelerometer_method():
+    from common.calibration.inertial import MIN_STATIC, calibrate_with_gravity
+
+    rng = np.random.default_rng(21)
+    mag = unit_vectors(rng, 300) * 40
+    moving = np.geomspace(0.2, 5.0, 300)[:, None] * unit_vectors(rng, 300) * 9.8  # never at rest
+    with pytest.raises(ValueError, match=f"samples at rest, {MIN_STATIC} needed"):
+        calibrate_with_gravity(mag, moving, 40.0, [(np.zeros(3), np.eye(3))])
+
+
 def test_unknown_method_and_accel_without_accelerometer():
     rng = np.random.default_rng(12)
     samples = unit_vectors(rng, 300) * 40

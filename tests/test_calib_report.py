@@ -59,6 +59,8 @@ def test_report_with_a_given_fit(tmp_path):
     out = tmp_path / "given"
     result = run("report", "calib", samples, "--fit", str(fit_path), "--out", str(out))
     assert result.returncode == 0, result.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["calib_ellipsoid.png", "calib_magnitude.png", "calib_sphere.png"]
     for path in out.iterdir():
         check_png(path)
     assert json.loads(fit.stdout)["unit"] == "uT"
@@ -73,3 +75,15 @@ def test_report_of_a_refused_set_and_a_bad_fit_file(tmp_path):
     bad.write_text('{"hard_iron": "x"}')
     broken = run("report", "calib", sample_file(tmp_path), "--fit", str(bad), "--out", str(out))
     assert broken.returncode == 2 and "not a calibration" in broken.stderr
+
+
+def test_report_of_missing_files(tmp_path):
+    out = tmp_path / "none"
+    absent = run("report", "calib", str(tmp_path / "absent.csv"), "--out", str(out))
+    assert absent.returncode == 2 and "no such file" in absent.stderr
+    no_fit = tmp_path / "absent.json"
+    missing_fit = run(
+        "report", "calib", sample_file(tmp_path), "--fit", str(no_fit), "--out", str(out)
+    )
+    assert missing_fit.returncode == 2 and "absent.json" in missing_fit.stderr
+    assert not out.exists()

@@ -218,7 +218,21 @@ def test_bad_session_requests(tmp_path, router_endpoint):
         no_session = run_calib(router_endpoint, "stop", "--dev", DEV)
         assert no_session.returncode != 0 and "start one first" in no_session.stderr
         bad_name = run_calib(router_endpoint, "get", "--dev", "a*b")
-        assert bad_name.returncode != 0
+        assert bad_name.returncode != 0 and "wildcard" in bad_name.stderr
+        session_key = keys.calibration_session("magstep", DEV)
+        for params, message in [
+            ("action=start;lat=10", "lat and lon go together"),
+            ("action=start;field_ut=abc", "field_ut must be a number, got 'abc'"),
+            ("action=start;lat=1;lon=2;date=May", "date must be YYYY-MM-DD, got 'May'"),
+            ("action=fly", "unknown action 'fly'"),
+        ]:
+            replies = list(session.get(f"{session_key}?{params}", timeout=10.0))
+            errors = [r.err.payload.to_bytes().decode() for r in replies if r.err is not None]
+            assert errors and message in errors[0], (params, errors)
+        assert (
+            json.loads(run_calib(router_endpoint, "status", "--dev", DEV, "--json").stdout)["state"]
+            == "idle"
+        )
         bad_file = tmp_path / "bad.json"
         bad_file.write_text('[{"hard_iron": [1]}]')
         refused = run_calib(router_endpoint, "import", str(bad_file), "--dev", DEV)

@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, run_magstep
 
 from common.calibration import Calibration, calibrate, given_field
 from services.calibration.store import CalibrationStore, StoreError
@@ -156,3 +156,27 @@ def test_sigkill_while_writing_leaves_every_committed_fit(tmp_path):
         assert store.active("dev1").version == versions[0]
         store.add("dev1", store.active("dev1").calibration, "after")
         assert store.active("dev1").version == versions[0] + 1
+
+
+def test_import_and_export_files_on_the_command_line(tmp_path):
+    store = str(tmp_path / "c.sqlite")
+    absent = run_magstep(
+        "calib", "import", str(tmp_path / "absent.json"), "--dev", "d1", "--store", store
+    )
+    assert absent.returncode != 0 and "absent.json" in absent.stderr
+    broken = tmp_path / "broken.json"
+    broken.write_text('[{"hard_iron": ')
+    malformed = run_magstep("calib", "import", str(broken), "--dev", "d1", "--store", store)
+    assert malformed.returncode != 0 and "broken.json is not JSON" in malformed.stderr
+    assert "Expecting value" in malformed.stderr
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"this is not a database at all" * 200)
+    unusable = run_magstep("calib", "export", "--dev", "d1", "--store", str(junk))
+    assert unusable.returncode != 0 and "not a usable calibration store" in unusable.stderr
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps([{**a_fit(10).as_dict(), "device": "x", "version": 4}]))
+    imported = run_magstep("calib", "import", str(good), "--dev", "d1", "--store", store)
+    assert imported.returncode == 0, imported.stderr
+    exported = run_magstep("calib", "export", "--dev", "d1", "--store", store)
+    assert exported.returncode == 0, exported.stderr
+    assert [fit["version"] for fit in json.loads(exported.stdout)] == [1]

@@ -233,11 +233,9 @@ def test_round_trip_every_identifier(spec, identifier):
                                                            (identifier, spec.name)]  # fmt: skip
         got = items[1].value
         if spec.kind == REAL and spec.count == 1:
-            assert isinstance(got, float) and got == value
-        elif spec.kind == REAL:
-            assert got == value
-        else:
-            assert got == value
+            assert isinstance(got, float)
+        assert got == value
+        # the first decode compiles this layout, the second takes the compiled path
         assert decoder.decode(payload) == {"PacketCounter": 7, spec.name: value}
         assert decoder.decode(payload) == {"PacketCounter": 7, spec.name: value}
     assert decoder.unknown_items == decoder.malformed_items == 0
@@ -411,3 +409,19 @@ def test_compiled_layouts_tell_apart_payloads_of_equal_length():
         assert decoder.decode(b) == {"PacketCounter": 2, "RateOfTurn": (4.0, 5.0, 6.0)}
         assert decoder.decode(c) == {"PacketCounter": 3, "Acceleration": (1.5, 0.0, 0.0)}
         assert decoder.decode(d) == {"SampleTimeFine": 4, "Acceleration": (7.0, 8.0, 9.0)}
+
+
+@pytest.mark.parametrize(
+    ("name", "payload", "message"),
+    [
+        ("DeviceID", b"\x01\x02\x03", "3 bytes, expected 4 or 8"),
+        ("FirmwareRev", b"\x01", "1 bytes, expected 3 or 11"),
+        ("ReqOutputConfigurationAck", b"\x10\x20\xff", "not whole 4-byte pairs"),
+        ("ReqBaudrateAck", b"\x77", "not a baud rate code"),
+    ],
+)
+def test_malformed_command_payloads_are_described_with_the_reason(name, payload, message):
+    frame = FrameParser().feed(encode_frame(tables.mid(name), payload))[0]
+    described = commands.describe_message(frame)
+    assert described["payload"] == payload.hex()
+    assert message in described["error"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ PARTIAL_COVERAGE = 0.6
 AUTO_OUTLIER_FRACTION = 0.01
 
 
-def json_ready(value):
+def json_ready(value: Any) -> Any:
     """Numbers, lists and maps with NaN and infinities replaced by None (strict JSON, msgpack)."""
     if isinstance(value, dict):
         return {str(k): json_ready(v) for k, v in value.items()}
@@ -139,7 +140,7 @@ def paper_fit(samples: np.ndarray, k_search: bool = True) -> Quadric:
         q4 = None
     if not k_search:
         if q4 is None:
-            raise NotAnEllipsoid("k = 4 fit failed")
+            raise NotAnEllipsoid("the k = 4 fit is not a real ellipsoid (k search off)")
         return q4
     try:
         qk, _ = search_k(prepared)

@@ -101,6 +101,7 @@ def decode_device_id(payload: bytes) -> int:
 
 
 def encode_device_id(device_id: int) -> bytes:
+    """DeviceID payload: 4 bytes, big-endian."""
     return device_id.to_bytes(4, "big")
 
 
@@ -110,11 +111,14 @@ def device_id_hex(device_id: int) -> str:
 
 
 def decode_product_code(payload: bytes) -> str:
+    """ProductCode payload as text (ASCII, trailing spaces and NULs removed)."""
     return payload.decode("ascii", errors="replace").strip(" \x00")
 
 
 @dataclass(frozen=True)
 class FirmwareRevision:
+    """FirmwareRev fields: major.minor.revision, and on newer devices build and SVN revision."""
+
     major: int
     minor: int
     revision: int
@@ -129,6 +133,7 @@ class FirmwareRevision:
 
 
 def decode_firmware(payload: bytes) -> FirmwareRevision:
+    """FirmwareRev payload (3 or 11 bytes); ValueError for any other length."""
     if len(payload) == 3:
         return FirmwareRevision(*payload)
     if len(payload) == 11:
@@ -138,6 +143,7 @@ def decode_firmware(payload: bytes) -> FirmwareRevision:
 
 
 def encode_firmware(firmware: FirmwareRevision) -> bytes:
+    """FirmwareRev payload: 3 bytes, or 11 with build and SVN revision."""
     head = bytes((firmware.major, firmware.minor, firmware.revision))
     if firmware.build is None:
         return head
@@ -152,12 +158,14 @@ def encode_baudrate(baud: int) -> bytes:
 
 
 def decode_baudrate(payload: bytes) -> int:
+    """Baud rate in bit/s of a one-byte baud code payload; ValueError for an unknown code."""
     if len(payload) != 1 or payload[0] not in BAUD_RATES:
         raise ValueError(f"not a baud rate code: {payload.hex()}")
     return BAUD_RATES[payload[0]]
 
 
 def message_name(message_id: int) -> str:
+    """Name of a MID, or ``0xNN`` for one not in the table."""
     return MESSAGE_NAMES.get(message_id, f"0x{message_id:02X}")
 
 

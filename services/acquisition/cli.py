@@ -54,6 +54,7 @@ def decode_log(path: str, out: TextIO, err: TextIO, as_json: bool) -> tuple[int,
 
 
 def format_message(described: dict[str, Any]) -> str:
+    """One text line of a described message: ``NAME field=value ...``."""
     fields = described.get("items", {k: v for k, v in described.items() if k != "mid"})
     parts = [described["mid"]]
     for name, value in fields.items():
@@ -85,7 +86,10 @@ def _emulate(args: argparse.Namespace) -> int:
 
     log = logging.getLogger("magstep.emulator")
     try:
-        device_id = int(args.device_id, 16)
+        try:
+            device_id = int(args.device_id, 16)
+        except ValueError as exc:
+            raise ValueError(f"--device-id {args.device_id!r} is not hexadecimal ({exc})") from None
         if not 0 <= device_id <= 0xFFFFFFFF:
             raise ValueError(f"--device-id {args.device_id} does not fit 32 bits")
         motion = emulator.MotionSettings(

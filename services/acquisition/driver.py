@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import serial
 
@@ -23,6 +25,7 @@ log = logging.getLogger("magstep.acquisition.driver")
 MTDATA2 = tables.mid("MTData2")
 WAKEUP = tables.mid("WakeUp")
 ERROR = tables.mid("Error")
+T = TypeVar("T")
 
 
 class DeviceNotResponding(ConnectionError):
@@ -31,6 +34,19 @@ class DeviceNotResponding(ConnectionError):
 
 class DeviceRestarted(ConnectionError):
     """The device sent WakeUp during measurement: it restarted and needs configuring again."""
+
+
+class MalformedReply(ConnectionError):
+    """A reply whose payload does not decode as its message says (a damaged or foreign device)."""
+
+
+def _decoded(decode: Callable[[bytes], T], frame: Frame, url: str) -> T:
+    """``decode(frame.payload)``; MalformedReply naming the message and the port otherwise."""
+    try:
+        return decode(frame.payload)
+    except ValueError as exc:
+        name = tables.MESSAGE_NAMES.get(frame.mid, f"0x{frame.mid:02X}")
+        raise MalformedReply(f"malformed {name} from {url}: {exc}") from None
 
 
 def port_url(device: str) -> str:
@@ -42,6 +58,8 @@ def port_url(device: str) -> str:
 
 @dataclass
 class DeviceInfo:
+    """What the device said about itself: DeviceID, product code, firmware, and the baud rate."""
+
     device_id: int
     product_code: str
     firmware: str
@@ -49,6 +67,7 @@ class DeviceInfo:
 
     @property
     def name(self) -> str:
+        """The device name in keys: DeviceID as 8 hex digits."""
         return commands.device_id_hex(self.device_id)
 
 
@@ -78,6 +97,7 @@ class MTDriver:
 
     # port ------------------------------------------------------------------------------
     def open(self) -> None:
+        """Open the port afresh (a new parser, nothing pending)."""
         self.close()
         self.port = serial.serial_for_url(self.url, baudrate=self.baud, timeout=0.02)
         self.parser = FrameParser()
@@ -88,6 +108,7 @@ class MTDriver:
             pass
 
     def close(self) -> None:
+        """Close the port if open; errors on closing a vanished port are ignored."""
         if self.port is not None:
             try:
                 self.port.close()
@@ -101,6 +122,7 @@ class MTDriver:
         return self.port
 
     def write(self, data: bytes) -> None:
+        """Send bytes to the device."""
         self._port().write(data)
 
     def read_frames(self) -> list[Frame]:
@@ -167,9 +189,9 @@ class MTDriver:
             if not self.find_baud:
                 raise
             self._search_baud()
-        device_id = commands.decode_device_id(self.transact("ReqDID").payload)
+        device_id = _decoded(commands.decode_device_id, self.transact("ReqDID"), self.url)
         product = commands.decode_product_code(self.transact("ReqProductCode").payload)
-        firmware = commands.decode_firmware(self.transact("ReqFWRev").payload)
+        firmware = _decoded(commands.decode_firmware, self.transact("ReqFWRev"), self.url)
         self.info = DeviceInfo(device_id, product, str(firmware), self.baud)
         log.info(
             "identified device_id=%s product=%s firmware=%s baud=%d",
@@ -198,7 +220,7 @@ class MTDriver:
         ack = self.transact(
             "SetOutputConfiguration", commands.encode_output_configuration(wanted), timeout_s=1.0
         )
-        accepted = commands.decode_output_configuration(ack.payload)
+        accepted = _decoded(commands.decode_output_configuration, ack, self.url)
         if accepted != wanted:
             log.warning(
                 "output_configuration_differs wanted=%s accepted=%s",
@@ -215,6 +237,7 @@ class MTDriver:
         self.go_to_config()
 
     def start_measurement(self) -> None:
+        """GoToMeasurement: the device starts streaming MTData2."""
         self.transact("GoToMeasurement")
 
     def start(self) -> DeviceInfo:

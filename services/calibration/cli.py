@@ -7,6 +7,10 @@ import datetime as dt
 import json
 import logging
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from common.calibration.field import GeomagneticField
 
 log = logging.getLogger("magstep.calibration")
 
@@ -31,7 +35,7 @@ def add_field_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--date", type=_date, help="date for IGRF, YYYY-MM-DD (default today)")
 
 
-def field_from_args(args: argparse.Namespace):
+def field_from_args(args: argparse.Namespace) -> GeomagneticField | None:
     """The GeomagneticField the flags describe, or None; ValueError for inconsistent flags."""
     from common.calibration.field import given_field, igrf_field
 

@@ -11,7 +11,12 @@ import argparse
 import json
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from common import messages
 
 QUERY_TIMEOUT_S = 30.0
 BAR_WIDTH = 30
@@ -58,7 +63,12 @@ def _selector(key: str, params: dict[str, Any]) -> str:
 
 
 def session_query(
-    args, device: str, action: str, extra: dict | None = None, payload=None, session=None
+    args: argparse.Namespace,
+    device: str,
+    action: str,
+    extra: dict | None = None,
+    payload: bytes | None = None,
+    session: zenoh.Session | None = None,
 ) -> dict:
     """One JSON answer of the session queryable (on `session`, or a new one)."""
     from common import keys
@@ -71,7 +81,9 @@ def session_query(
         return json.loads(_get(own, selector, payload)[0])
 
 
-def calibration_query(args, device: str, params: dict[str, Any]) -> list:
+def calibration_query(
+    args: argparse.Namespace, device: str, params: dict[str, Any]
+) -> list[messages.CalibrationRecord]:
     """CalibrationRecords answered for a device (newest first for history)."""
     from common import keys, messages
 
@@ -114,12 +126,10 @@ def _fail(command: str, exc: BaseException) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from services.calibration.cli import field_from_args
     from services.calibration.service import CalibrationService
     from services.calibration.store import StoreError
 
     try:
-        field_from_args(args)
         service = CalibrationService(args)
     except (StoreError, ValueError) as exc:
         return _fail("serve", exc)
@@ -242,7 +252,10 @@ def _import(args: argparse.Namespace) -> int:
     try:
         with open(args.file, encoding="utf-8") as f:
             text = f.read()
-        fits = json.loads(text)
+        try:
+            fits = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{args.file} is not JSON: {exc}") from None
         if args.store:
             with CalibrationStore(args.store) as store:
                 stored = store.import_fits(fits, device=args.dev, activate=args.activate)
@@ -251,7 +264,7 @@ def _import(args: argparse.Namespace) -> int:
             extra = {"activate": None} if args.activate else {}
             answer = session_query(args, args.dev, "import", extra, payload=text.encode())
             versions = answer["imported"]
-    except (OSError, json.JSONDecodeError, QueryFailed, StoreError, ValueError) as exc:
+    except (OSError, QueryFailed, StoreError, ValueError) as exc:
         return _fail("import", exc)
     print(f"imported {len(versions)} fit(s) for {args.dev} as version(s) {versions}")
     return 0

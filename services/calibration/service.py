@@ -27,6 +27,7 @@ from common import bus, keys, messages
 from common.calibration import CalibrationRefused, calibrate
 from common.calibration.field import GeomagneticField, given_field, igrf_field
 from common.calibration.quality import coverage
+from services.calibration.cli import field_from_args
 from services.calibration.store import CalibrationStore, StoredFit
 from services.runtime import Service
 
@@ -85,16 +86,35 @@ def session_coverage(mag: np.ndarray, active: StoredFit | None) -> float:
     return coverage(directions)
 
 
-def field_from_params(params: dict[str, str], default: GeomagneticField | None):
+def _number(params: dict[str, str], name: str, default: float | None = None) -> float:
+    """A query parameter as a float; ValueError naming the parameter otherwise."""
+    if name not in params and default is not None:
+        return default
+    try:
+        return float(params[name])
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {params[name]!r}") from None
+
+
+def field_from_params(
+    params: dict[str, str], default: GeomagneticField | None
+) -> GeomagneticField | None:
     """field_ut=B, or lat=..;lon=..[;alt_m=..][;date=YYYY-MM-DD]; else the service default."""
     import datetime as dt
 
     if "field_ut" in params:
-        return given_field(float(params["field_ut"]))
+        return given_field(_number(params, "field_ut"))
     if "lat" in params or "lon" in params:
-        date = dt.date.fromisoformat(params["date"]) if "date" in params else dt.date.today()
+        if "lat" not in params or "lon" not in params:
+            raise ValueError("lat and lon go together")
+        date = dt.date.today()
+        if "date" in params:
+            try:
+                date = dt.date.fromisoformat(params["date"])
+            except (TypeError, ValueError):
+                raise ValueError(f"date must be YYYY-MM-DD, got {params['date']!r}") from None
         return igrf_field(
-            float(params["lat"]), float(params["lon"]), float(params.get("alt_m", 0.0)), date
+            _number(params, "lat"), _number(params, "lon"), _number(params, "alt_m", 0.0), date
         )
     return default
 
@@ -103,18 +123,10 @@ class CalibrationService:
     """One running calibration service over a store file."""
 
     def __init__(self, args: argparse.Namespace) -> None:
+        self.default_field: GeomagneticField | None = field_from_args(args)
         self.service = Service("calibration", args)
         self.ns = self.service.namespace
         self.store = CalibrationStore(args.store)
-        self.default_field: GeomagneticField | None = None
-        if getattr(args, "field_ut", None) is not None:
-            self.default_field = given_field(args.field_ut)
-        elif getattr(args, "lat", None) is not None and getattr(args, "lon", None) is not None:
-            import datetime as dt
-
-            self.default_field = igrf_field(
-                args.lat, args.lon, args.alt_m, args.date or dt.date.today()
-            )
         self.lock = threading.Lock()
         self.sessions: dict[str, Session] = {}
         self.active: dict[str, StoredFit | None] = {}
@@ -304,19 +316,24 @@ class CalibrationService:
         payload = query.payload
         if payload is None:
             raise ValueError("import needs a JSON list of fits as the query payload")
-        fits = json.loads(payload.to_bytes())
+        try:
+            fits = json.loads(payload.to_bytes())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"import payload is not a JSON list of fits: {exc}") from None
         stored = self.store.import_fits(fits, device=device, activate="activate" in params)
         self._data_version = None
         return {"imported": [f.version for f in stored], **self._status_of(device)}
 
     # lifecycle --------------------------------------------------------------------------------
     def details(self) -> dict:
+        """Status details: the store file, devices in a session, active version per device."""
         with self.lock:
             sessions = sorted(self.sessions)
             active = {d: (f.version if f else None) for d, f in self.active.items()}
         return {"store": str(self.store.path), "sessions": sessions, "active_versions": active}
 
     def run(self) -> int:
+        """Serve until stopped; the exit status."""
         service = self.service
         service.add_details(self.details)
         service.add_closer(self.store.close)

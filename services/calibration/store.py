@@ -15,9 +15,12 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common.calibration import Calibration
+
+if TYPE_CHECKING:
+    from common import messages
 
 SCHEMA_VERSION = 1
 
@@ -67,7 +70,7 @@ class StoredFit:
             **self.calibration.as_dict(),
         }
 
-    def to_record(self):
+    def to_record(self) -> messages.CalibrationRecord:
         """The wire message (messages.CalibrationRecord) of this fit."""
         from common import messages
 
