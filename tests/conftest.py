@@ -127,3 +127,31 @@ def served_history(endpoint: str, device: str, timeout_s: float) -> list[dict] |
         return result.returncode == 0 and json.loads(result.stdout)
 
     return wait_until(history, timeout_s, 0.5)
+
+
+def calibration_service_answers(endpoint: str, device: str, timeout_s: float) -> bool:
+    """True once `magstep calib status` gets an answer from a calibration service."""
+    return wait_until(
+        lambda: run_calib(endpoint, "status", "--dev", device).returncode == 0, timeout_s, 0.5
+    )
+
+
+class RunningEmulator:
+    """An emulated MTi served on a pty at ``link`` by a thread, until :meth:`close`."""
+
+    def __init__(self, link: str, device, faults=None) -> None:
+        import threading
+
+        from services.acquisition import emulator
+
+        self.device = device
+        self.pty = emulator.PtyLink(device, link, faults)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.pty.run, args=(self.stop.is_set,), daemon=True)
+        self.thread.start()
+        assert wait_until(lambda: os.path.exists(link), 10), f"no pty appeared at {link}"
+
+    def close(self) -> None:
+        """Stop serving; the pty and its link go away."""
+        self.stop.set()
+        self.thread.join(5)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import threading
 import time
 
 import pytest
-from conftest import wait_until
+from conftest import RunningEmulator, wait_until
 
 from common.mt import commands, mtdata2, tables
 from common.mt.frame import Frame, encode_frame
@@ -15,20 +13,6 @@ from common.mt.mtdata2 import MTData2Decoder
 from common.mt.samples import SampleAssembler
 from services.acquisition import emulator
 from services.acquisition.driver import DeviceNotResponding, MalformedReply, MTDriver, port_url
-
-
-class RunningEmulator:
-    def __init__(self, link: str, device: emulator.EmulatedMTi, faults=None) -> None:
-        self.device = device
-        self.pty = emulator.PtyLink(device, link, faults)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self.pty.run, args=(self.stop.is_set,), daemon=True)
-        self.thread.start()
-        assert wait_until(lambda: os.path.exists(link), 10)
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(5)
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import (
+    calibration_service_answers,
     free_port,
     run_calib,
     served_history,
@@ -61,9 +62,9 @@ def test_emulated_mti_session_store_serve_and_sigkill(tmp_path, router_endpoint)
 
     session.declare_subscriber(keys.mag_corrected("magstep", DEV), on_corrected)
     try:
-        assert wait_until(
-            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 60, 0.5
-        ), (tmp_path / "serve.log").read_text()
+        assert calibration_service_answers(router_endpoint, DEV, 60), (
+            tmp_path / "serve.log"
+        ).read_text()
         started = run_calib(router_endpoint, "start", "--dev", DEV, "--field-ut", str(FIELD_UT))
         assert started.returncode == 0, started.stderr
 

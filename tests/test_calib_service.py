@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import (
+    calibration_service_answers,
     free_port,
     run_calib,
     served_history,
@@ -124,9 +125,9 @@ def test_sessions_store_serve_apply_and_survive_sigkill(tmp_path, router_endpoin
     session.declare_subscriber(keys.mag_corrected("magstep", DEV), corrected)
     try:
         # the service answers, with no fit yet
-        assert wait_until(
-            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
-        ), (tmp_path / "serve.log").read_text()
+        assert calibration_service_answers(router_endpoint, DEV, 30), (
+            tmp_path / "serve.log"
+        ).read_text()
         none = run_calib(router_endpoint, "get", "--dev", DEV)
         assert none.returncode != 0 and "no active calibration" in none.stderr
         feeder.thread.start()
@@ -212,9 +213,9 @@ def test_bad_session_requests(tmp_path, router_endpoint):
     )  # fmt: skip
     session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
     try:
-        assert wait_until(
-            lambda: run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0, 30, 0.5
-        ), (tmp_path / "serve.log").read_text()
+        assert calibration_service_answers(router_endpoint, DEV, 30), (
+            tmp_path / "serve.log"
+        ).read_text()
         no_session = run_calib(router_endpoint, "stop", "--dev", DEV)
         assert no_session.returncode != 0 and "start one first" in no_session.stderr
         bad_name = run_calib(router_endpoint, "get", "--dev", "a*b")

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import os
-import threading
 
 import numpy as np
 import pytest
 import serial
-from conftest import wait_until
+from conftest import RunningEmulator, wait_until
 
 from common.mt import commands, mtdata2, tables
 from common.mt.frame import FrameParser, encode_frame
@@ -138,15 +137,6 @@ def test_unknown_scenario_is_refused():
         EmulatedMTi(MotionSettings(scenario="moonwalk"), now=0.0).motion  # noqa: B018
 
 
-def run_link(link: str, device: EmulatedMTi, faults: emulator.Faults):
-    pty = emulator.PtyLink(device, link, faults)
-    stop = threading.Event()
-    thread = threading.Thread(target=pty.run, args=(stop.is_set,), daemon=True)
-    thread.start()
-    assert wait_until(lambda: os.path.exists(link), 10)
-    return pty, stop, thread
-
-
 def read_frames(port: serial.Serial, parser: FrameParser, count: int) -> list:
     frames = []
     deadline_reads = 2000
@@ -160,7 +150,8 @@ def test_pty_faults_checksums_and_dropped_bytes(tmp_path):
     link = str(tmp_path / "mti")
     device = EmulatedMTi(MotionSettings(scenario="calibration", noise=False))
     faults = emulator.Faults(drop_byte_probability=0.1, corrupt_checksum_probability=0.1, seed=2)
-    pty, stop, thread = run_link(link, device, faults)
+    running = RunningEmulator(link, device, faults)
+    pty = running.pty
     try:
         port = serial.serial_for_url(link, baudrate=115200, timeout=0.05)
         parser = FrameParser()
@@ -170,15 +161,15 @@ def test_pty_faults_checksums_and_dropped_bytes(tmp_path):
         assert parser.bad_frames > 0
         assert pty.frames_corrupted > 0 and pty.bytes_dropped > 0
     finally:
-        stop.set()
-        thread.join(5)
+        running.close()
 
 
 def test_pty_unplug_comes_back_at_the_same_link_and_pause_drops_output(tmp_path):
     link = str(tmp_path / "mti")
     device = EmulatedMTi(MotionSettings(scenario="calibration", noise=False))
     faults = emulator.Faults(unplug_s=0.3, pause_s=0.3)
-    pty, stop, thread = run_link(link, device, faults)
+    running = RunningEmulator(link, device, faults)
+    pty = running.pty
     try:
         first = os.path.realpath(link)
         port = serial.serial_for_url(link, baudrate=115200, timeout=0.05)
@@ -200,8 +191,7 @@ def test_pty_unplug_comes_back_at_the_same_link_and_pause_drops_output(tmp_path)
         assert wait_until(lambda: pty.frames_dropped > dropped_before + 10, 10)
         port.close()
     finally:
-        stop.set()
-        thread.join(5)
+        running.close()
 
 
 def test_default_scenario_joins_into_a_seamless_loop():
