@@ -197,17 +197,18 @@ class ChannelSubscriber:
         self._thread = threading.Thread(
             target=self._drain, name=name or f"sub:{key_expr}", daemon=True
         )
-        self._closed = threading.Event()
         self._thread.start()
 
     def _drain(self) -> None:
-        while not self._closed.is_set():
+        recv = self._channel.recv
+        handler = self._handler
+        while True:
             try:
-                sample = self._channel.recv()
+                sample = recv()
             except Exception:  # the channel is closed when the subscriber is undeclared
                 break
             try:
-                self._handler(sample)
+                handler(sample)
             except Exception as exc:
                 if self._on_error is not None:
                     self._on_error(sample, exc)
@@ -216,7 +217,6 @@ class ChannelSubscriber:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Undeclare the subscriber and wait for the thread to finish what it holds."""
-        self._closed.set()
         try:
             self._subscriber.undeclare()
         except Exception:

@@ -16,7 +16,7 @@ import json
 import math
 from dataclasses import dataclass
 from functools import cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 
@@ -107,8 +107,7 @@ POSE_IN_FRAME = SchemaSpec(
 )
 
 
-@dataclass(frozen=True)
-class Classified:
+class Classified(NamedTuple):
     """A payload's kind (``raw`` when unusable), its decoded map (None when raw), and log time.
 
     log_time_ns: the first sample's host time ``t_host[0]`` in ns since the Unix epoch for blocks,
