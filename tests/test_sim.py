@@ -13,13 +13,16 @@ from common.sim import (
     Gait,
     ImuModel,
     MagnetometerModel,
+    calibrate_and_walk,
     calibration_rotation,
+    concatenate,
     random_distortion,
     rotation,
     simulate,
     strapdown,
     tilted_rotation,
     tumble,
+    turn_in_place,
     walk,
     walk_figure_eight,
     walk_rectangle,
@@ -36,6 +39,8 @@ SCENARIOS = {
     "calibration_rotation": lambda: calibration_rotation(rate_hz=100.0),
     "tumble": lambda: tumble(duration_s=40.0, rate_hz=100.0, seed=3),
     "tilted_rotation": lambda: tilted_rotation(rate_hz=100.0),
+    "turn_in_place": lambda: turn_in_place(2.5, -2.5, np.array([3.0, 4.0, 0.0]), rate_hz=100.0),
+    "calibrate_and_walk": lambda: calibrate_and_walk(rate_hz=100.0),
 }
 
 WALKS = {
@@ -252,6 +257,30 @@ def test_tilted_rotation_stays_within_the_tilt_and_turns_in_yaw():
     assert coverage(simulate(truth, mag=MagnetometerModel()).mag) < 0.8
 
 
+def test_turn_in_place_takes_the_shorter_way_and_stands_still():
+    truth = turn_in_place(2.5, -2.5, np.array([3.0, 4.0, 0.0]), rate_hz=100.0)
+    turned = np.unwrap(truth.heading_rad)
+    assert turned[-1] - turned[0] == pytest.approx(2 * math.pi - 5.0, abs=1e-9)
+    assert np.all(truth.position == [3.0, 4.0, 0.0]) and np.all(truth.velocity == 0.0)
+    assert truth.stance[0] and truth.stance[-1] and not truth.stance.all()
+    assert truth.duration_s == pytest.approx(6.0)
+
+
+def test_calibrate_and_walk_loops_back_to_its_start():
+    truth = calibrate_and_walk(rate_hz=100.0)
+    assert truth.name == "calibration_rotation+walk_rectangle+turn_in_place"
+    assert truth.position[-1] == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+    assert rotation.angle_between(truth.quaternion[0], truth.quaternion[-1]) < 1e-9
+    assert np.array_equal(truth.t, np.arange(len(truth)) / 100.0)
+
+
+def test_only_trajectories_of_one_rate_join():
+    with pytest.raises(ValueError, match="cannot join 'tumble' \\(200.0 Hz"):
+        concatenate(calibration_rotation(rate_hz=100.0), tumble(duration_s=5.0, rate_hz=200.0))
+    with pytest.raises(ValueError, match="at least one"):
+        concatenate()
+
+
 # --- magnetometer -------------------------------------------------------------------------------
 
 
@@ -420,6 +449,8 @@ def test_bad_waypoints_are_rejected(waypoints, message):
         (lambda: tumble(duration_s=float("nan")), "duration_s"),
         (lambda: tilted_rotation(max_tilt_deg=120.0), "max_tilt_deg"),
         (lambda: tilted_rotation(max_tilt_deg=-5.0), "max_tilt_deg"),
+        (lambda: turn_in_place(0.0, 1.0, np.zeros(3), turn_s=0.0), "turn_s"),
+        (lambda: turn_in_place(0.0, 1.0, np.zeros(3), still_s=-1.0), "still_s"),
         (lambda: MagnetometerModel(hard_iron=(1.0, 2.0)), "hard_iron"),
         (lambda: MagnetometerModel(hard_iron=(1.0, float("nan"), 0.0)), "hard_iron"),
         (lambda: MagnetometerModel(soft_iron=np.zeros((3, 3))), "soft_iron"),

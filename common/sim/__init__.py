@@ -2,9 +2,11 @@
 
 from common.sim.scenarios import (
     Gait,
+    calibrate_and_walk,
     calibration_rotation,
     tilted_rotation,
     tumble,
+    turn_in_place,
     walk,
     walk_figure_eight,
     walk_rectangle,
@@ -19,7 +21,7 @@ from common.sim.sensors import (
     random_distortion,
     simulate,
 )
-from common.sim.trajectory import Trajectory, from_poses, gravity_enu, strapdown
+from common.sim.trajectory import Trajectory, concatenate, from_poses, gravity_enu, strapdown
 
 __all__ = [
     "Disturbance",
@@ -28,7 +30,9 @@ __all__ = [
     "MagnetometerModel",
     "SensorData",
     "Trajectory",
+    "calibrate_and_walk",
     "calibration_rotation",
+    "concatenate",
     "earth_field_enu",
     "from_poses",
     "gravity_enu",
@@ -37,6 +41,7 @@ __all__ = [
     "strapdown",
     "tilted_rotation",
     "tumble",
+    "turn_in_place",
     "walk",
     "walk_figure_eight",
     "walk_rectangle",

@@ -19,6 +19,7 @@ from common.sim import rotation
 from common.sim.trajectory import (
     STANDARD_GRAVITY_M_S2,
     Trajectory,
+    concatenate,
     from_poses,
     validate_rate,
 )
@@ -133,6 +134,33 @@ def calibration_rotation(
     position, velocity = _still_position(len(t))
     return from_poses(
         rate, position, velocity, quaternion, ~moving, "calibration_rotation", gravity_m_s2
+    )
+
+
+def turn_in_place(
+    from_yaw_rad: float,
+    to_yaw_rad: float,
+    at_enu: np.ndarray,
+    rate_hz: float = 100.0,
+    still_s: float = 1.0,
+    turn_s: float = 4.0,
+    gravity_m_s2: float = STANDARD_GRAVITY_M_S2,
+) -> Trajectory:
+    """Standing flat at `at_enu` (m), a minimum-jerk yaw turn from `from_yaw_rad` to
+    `to_yaw_rad` the shorter way over turn_s seconds, still for still_s before and after:
+    brings a looped walk back to the heading it started with."""
+    rate = validate_rate(rate_hz)
+    still = _finite("still_s", still_s, low=0.0)
+    turn = _positive("turn_s", turn_s)
+    t = _sample_times(2 * still + turn, rate)
+    step = _smoothstep((t - still) / turn)[0]
+    delta = (to_yaw_rad - from_yaw_rad + math.pi) % (2 * math.pi) - math.pi
+    yaw = from_yaw_rad + delta * step
+    quaternion = rotation.from_yaw_pitch_roll(yaw, np.zeros_like(yaw), np.zeros_like(yaw))
+    position = np.broadcast_to(np.asarray(at_enu, dtype=float), (len(t), 3)).copy()
+    stance = (t <= still) | (t >= still + turn)
+    return from_poses(
+        rate, position, np.zeros((len(t), 3)), quaternion, stance, "turn_in_place", gravity_m_s2
     )
 
 
@@ -420,3 +448,13 @@ def walk_figure_eight(
     return walk(
         _rotated(points, initial_heading_deg), rate_hz, gait, gravity_m_s2, "walk_figure_eight"
     )
+
+
+def calibrate_and_walk(rate_hz: float = 100.0) -> Trajectory:
+    """The paper's calibration rotation at the origin, two laps of the default rectangle back
+    to it, and a turn in place to the starting heading, so that the whole repeats seamlessly."""
+    calibration = calibration_rotation(rate_hz=rate_hz)
+    rectangle = walk_rectangle(laps=2, rate_hz=rate_hz)
+    end_yaw = float(rotation.heading(rectangle.quaternion[-1]))
+    back = turn_in_place(end_yaw, 0.0, rectangle.position[-1], rate_hz=rate_hz)
+    return concatenate(calibration, rectangle, back)

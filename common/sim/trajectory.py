@@ -137,6 +137,38 @@ def from_poses(
     )
 
 
+def concatenate(*parts: Trajectory) -> Trajectory:
+    """One trajectory of several that join: each part starts at rest where the previous one
+    ends. Same rate and gravity throughout (ValueError otherwise); the name is the parts' names
+    joined with "+"."""
+    if not parts:
+        raise ValueError("concatenate needs at least one trajectory")
+    first = parts[0]
+    for part in parts[1:]:
+        if part.rate_hz != first.rate_hz or part.gravity_m_s2 != first.gravity_m_s2:
+            raise ValueError(
+                f"cannot join {part.name!r} ({part.rate_hz} Hz, g = {part.gravity_m_s2}) to "
+                f"{first.name!r} ({first.rate_hz} Hz, g = {first.gravity_m_s2})"
+            )
+
+    def joined(name: str) -> np.ndarray:
+        return np.concatenate([getattr(part, name) for part in parts])
+
+    count = sum(len(part) for part in parts)
+    return Trajectory(
+        t=np.arange(count) / first.rate_hz,
+        position=joined("position"),
+        velocity=joined("velocity"),
+        quaternion=rotation.make_continuous(joined("quaternion")),
+        angular_rate=joined("angular_rate"),
+        specific_force=joined("specific_force"),
+        stance=joined("stance"),
+        rate_hz=first.rate_hz,
+        name="+".join(part.name for part in parts),
+        gravity_m_s2=first.gravity_m_s2,
+    )
+
+
 def strapdown(
     angular_rate: np.ndarray,
     specific_force: np.ndarray,

@@ -34,7 +34,7 @@ from common.mt import commands, mtdata2, tables
 from common.mt.commands import OutputSetting
 from common.mt.frame import Frame, FrameParser, encode_frame
 from common.sim import rotation, scenarios, sensors
-from common.sim.trajectory import Trajectory, from_poses, gravity_enu
+from common.sim.trajectory import gravity_enu
 
 log = logging.getLogger("magstep.emulator")
 
@@ -48,54 +48,6 @@ SCENARIOS = (
 )  # fmt: skip
 """calibrate_and_walk: the paper's calibration rotation at the origin, a rectangle walk of two
 laps back to it, and a turn in place to the starting heading (so that the loop joins)."""
-
-
-def _concatenate(*parts):
-    """One trajectory of several that join (each starts where the previous ends, at rest)."""
-
-    def joined(name: str) -> np.ndarray:
-        return np.concatenate([getattr(part, name) for part in parts])
-
-    first = parts[0]
-    count = sum(len(part) for part in parts)
-    return Trajectory(
-        t=np.arange(count) / first.rate_hz,
-        position=joined("position"),
-        velocity=joined("velocity"),
-        quaternion=rotation.make_continuous(joined("quaternion")),
-        angular_rate=joined("angular_rate"),
-        specific_force=joined("specific_force"),
-        stance=joined("stance"),
-        rate_hz=first.rate_hz,
-        name="+".join(part.name for part in parts),
-        gravity_m_s2=first.gravity_m_s2,
-    )
-
-
-def _turn_in_place(rate_hz: float, from_yaw_rad: float, to_yaw_rad: float, at_enu: np.ndarray):
-    """Standing flat at ``at_enu``, a smooth yaw turn (the shorter way) over 4 s, still 1 s
-    before and after: brings a looped walk back to the heading it started with."""
-    still_s, turn_s = 1.0, 4.0
-    count = round((2 * still_s + turn_s) * rate_hz)
-    t = np.arange(count + 1) / rate_hz
-    x = np.clip((t - still_s) / turn_s, 0.0, 1.0)
-    step = x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
-    delta = (to_yaw_rad - from_yaw_rad + math.pi) % (2 * math.pi) - math.pi
-    yaw = from_yaw_rad + delta * step
-    quaternion = rotation.from_yaw_pitch_roll(yaw, np.zeros_like(yaw), np.zeros_like(yaw))
-    position = np.broadcast_to(at_enu, (count + 1, 3)).copy()
-    still = (t <= still_s) | (t >= still_s + turn_s)
-    return from_poses(
-        rate_hz, position, np.zeros((count + 1, 3)), quaternion, still, "turn_in_place"
-    )
-
-
-def _calibrate_and_walk(rate_hz: float) -> Trajectory:
-    calibration = scenarios.calibration_rotation(rate_hz=rate_hz)
-    walk = scenarios.walk_rectangle(laps=2, rate_hz=rate_hz)
-    end_yaw = float(rotation.heading(walk.quaternion[-1]))
-    back = _turn_in_place(rate_hz, end_yaw, 0.0, walk.position[-1])
-    return _concatenate(calibration, walk, back)
 
 
 def default_output(
@@ -187,7 +139,7 @@ class SimulatedMotion:
         self.settings = settings
         self.rate_hz = rate_hz
         make = {
-            "calibrate_and_walk": lambda: _calibrate_and_walk(rate_hz),
+            "calibrate_and_walk": lambda: scenarios.calibrate_and_walk(rate_hz),
             "walk_rectangle": lambda: scenarios.walk_rectangle(laps=2, rate_hz=rate_hz),
             "walk_straight": lambda: scenarios.walk_straight(rate_hz=rate_hz),
             "walk_figure_eight": lambda: scenarios.walk_figure_eight(rate_hz=rate_hz),
