@@ -10,8 +10,8 @@ import zenoh
 from conftest import free_port, run_magstep, shared_data_path, wait_until
 
 from common import bus, keys, messages
-from common.mt.frame import FrameParser
-from common.mt.mtdata2 import MTData2Decoder
+from common.mt.frame import FrameParser, encode_frame
+from common.mt.mtdata2 import MTData2Decoder, encode_mtdata2, xdi
 from services.acquisition.replay import (
     FootCsvReplay,
     MTLogReplay,
@@ -20,6 +20,7 @@ from services.acquisition.replay import (
     read_foot_csv,
 )
 
+ACC = xdi("Acceleration")
 IMU_CAPTURE = "xsens/mtig710-float32-imu/output.bin"
 FOOT = "foot/pyshoe-vicon-2017-11-27-11-13-10.csv"
 
@@ -75,6 +76,25 @@ def test_bad_csv_is_a_clear_error(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(ReplayError, match=message):
         read_foot_csv(path)
+
+
+def test_damaged_mt_log_replays_every_intact_sample(tmp_path):
+    frames = [
+        encode_frame(0x36, encode_mtdata2([(0x1020, k), (0x1060, 100 * k), (ACC, (k, 0.0, 9.8))]))
+        for k in range(10)
+    ]
+    broken = bytearray(frames[4])
+    broken[-1] ^= 0x5A
+    log = b"".join(frames[:4]) + b"\x00\xfa\x13" + bytes(broken) + b"".join(frames[5:])
+    path = tmp_path / "damaged.bin"
+    path.write_bytes(log + frames[9][:5])
+    replay = MTLogReplay(str(path), speed=None, batch=3)
+    samples = [s for batch in replay.batches() for s in batch]
+    assert [s.counter for s in samples] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    assert [s.acc[0] for s in samples] == [0.0, 1.0, 2.0, 3.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+    assert replay.assembler.lost_samples == 1
+    reasons = [bad.reason for bad in replay.parser.take_errors()]
+    assert reasons == ["garbage", "checksum", "truncated"] and replay.parser.bad_frames == 3
 
 
 def test_missing_replay_file(tmp_path):

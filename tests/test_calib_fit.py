@@ -338,6 +338,23 @@ def test_refuses_outlier_dominated():
     assert "iron" in info.value.remedy
 
 
+def test_fit_gates_say_which_figure_failed():
+    from common.calibration.gates import check_fit
+
+    good = {"axis_ratio": 1.2, "coverage": 0.9, "outlier_fraction": 0.0}
+    check_fit(good, True)
+    with pytest.raises(NotAnEllipsoid, match="not a real ellipsoid"):
+        check_fit(good, False)
+    with pytest.raises(NotAnEllipsoid, match="axis ratio 12.0 > 10.0"):
+        check_fit({**good, "axis_ratio": 12.0}, True)
+    with pytest.raises(NotAnEllipsoid, match="axis ratio nan"):
+        check_fit({**good, "axis_ratio": float("nan")}, True)
+    with pytest.raises(NotAnEllipsoid, match="cover only 5 % of the fitted surface"):
+        check_fit({**good, "coverage": 0.05}, True)
+    with pytest.raises(OutlierDominated, match="30 % of samples off the field magnitude"):
+        check_fit({**good, "outlier_fraction": 0.3}, True)
+
+
 def test_refuses_non_ellipsoid():
     rng = np.random.default_rng(17)
     t, v = rng.uniform(0, 2 * np.pi, 2000), rng.uniform(-1.5, 1.5, 2000)
