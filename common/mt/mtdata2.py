@@ -177,10 +177,12 @@ class DataItem:
 
     @property
     def precision(self) -> str:
+        """Name of the precision bits (Float32, Fp1220, Fp1632, Float64)."""
         return PRECISIONS[self.identifier & PRECISION_MASK]
 
     @property
     def coordinates(self) -> str:
+        """Name of the coordinate-system bits (ENU, NED, NWU, or reserved)."""
         return COORDINATES.get(self.identifier & COORDINATES_MASK, "reserved")
 
 

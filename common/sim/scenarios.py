@@ -267,6 +267,7 @@ class Gait:
     corner_deg: float = 30.0
 
     def validated(self) -> Gait:
+        """This gait; ValueError naming the first field out of range."""
         _positive("stride_m", self.stride_m)
         _positive("step_period_s", self.step_period_s)
         _finite("stance_s", self.stance_s, low=0.0)

@@ -220,6 +220,8 @@ class SimulatedMotion:
 
 @dataclass
 class DeviceIdentity:
+    """What the emulated device answers to ReqDID, ReqProductCode and ReqFWRev."""
+
     device_id: int = 0x077005A1
     product_code: str = "MTi-G-710-2A8G4"
     firmware: commands.FirmwareRevision = field(
@@ -268,10 +270,12 @@ class EmulatedMTi:
 
     @property
     def rate_hz(self) -> int:
+        """Packets per second of the current output configuration."""
         return packet_rate(self.output)
 
     @property
     def motion(self) -> SimulatedMotion:
+        """The simulated motion at the current packet rate (built on first use)."""
         if self._motion is None or self._motion.rate_hz != self.rate_hz:
             self._motion = SimulatedMotion(self.motion_settings, self.rate_hz)
         return self._motion
@@ -295,6 +299,7 @@ class EmulatedMTi:
         return out
 
     def take_outbox(self) -> list[bytes]:
+        """Frames queued by the device itself (WakeUp at power-up), emptying the queue."""
         out, self._outbox = self._outbox, []
         return out
 
@@ -530,9 +535,11 @@ class PtyLink:
         self._unplug_requested = True
 
     def request_pause(self) -> None:
+        """Pause the output (for ``faults.pause_s``) at the next loop turn."""
         self._pause_requested = True
 
     def host_baud(self) -> int | None:
+        """The baud rate the host set on the pty, None when unplugged or not a standard rate."""
         if self.master is None:
             return None
         try:

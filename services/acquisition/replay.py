@@ -44,6 +44,7 @@ class Pacer:
         self._origin: tuple[float, float] | None = None
 
     def wait_for(self, t_device: float) -> None:
+        """Sleep until the sample of device time ``t_device`` (s) is due; at once when unpaced."""
         if self.speed is None:
             return
         now = time.monotonic()
@@ -89,6 +90,7 @@ class MTLogReplay:
         return device_name_from_path(self.path)
 
     def batches(self, stop: Callable[[], bool] = lambda: False) -> Iterator[list[Sample]]:
+        """The log's MTData2 samples in batches of ``batch``, paced, until the end or ``stop()``."""
         pacer = Pacer(self.speed, stop)
         pending: list[Sample] = []
         with open(self.path, "rb") as log:
@@ -149,9 +151,11 @@ class FootCsvReplay:
         self.samples = 0
 
     def device_name(self) -> str:
+        """The file name, made key-safe."""
         return device_name_from_path(self.path)
 
     def batches(self, stop: Callable[[], bool] = lambda: False) -> Iterator[list[Sample]]:
+        """The rows as samples in batches of ``batch``, paced, until the end or ``stop()``."""
         pacer = Pacer(self.speed, stop)
         pending: list[Sample] = []
         for index, row in enumerate(self.data):

@@ -176,6 +176,8 @@ class Acquisition:
         return emulator.default_output(rate, inertial, precision, deltas=self.args.deltas)
 
     def run_live(self, device: str) -> None:
+        """Configure the device and publish its samples until stopped, reconnecting when the
+        port goes away (backoff BACKOFF_MIN_S doubling to BACKOFF_MAX_S)."""
         driver = MTDriver(
             device,
             baud=self.args.baud,
@@ -237,6 +239,7 @@ class Acquisition:
 
     # replay ----------------------------------------------------------------------------
     def run_replay(self, path: str) -> None:
+        """Publish the samples of a replay file, paced by ``--speed`` or as fast as possible."""
         speed = None if self.args.fast else self.args.speed
         batch = self.args.block if not self.args.fast else max(self.args.block, 1000)
         source = open_replay(path, speed, batch)
@@ -306,6 +309,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser, sources: Iterable[str] = ()) -> None:
+    """The flags of `magstep acquire`."""
     from services.runtime import add_service_arguments
 
     add_service_arguments(parser)

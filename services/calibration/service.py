@@ -48,6 +48,7 @@ class Session:
     count: int = 0
 
     def add_mag(self, block: messages.MagBlock) -> None:
+        """Keep a block's readings and counters, up to MAX_SESSION_SAMPLES in all."""
         room = MAX_SESSION_SAMPLES - self.count
         if room <= 0:
             return
@@ -56,6 +57,7 @@ class Session:
         self.count += min(room, len(block))
 
     def add_imu(self, block: messages.ImuBlock) -> None:
+        """Keep a block's accelerometer readings by packet counter."""
         if len(self.acc) >= MAX_SESSION_SAMPLES:
             return
         for counter, acc in zip(block.counter, block.acc, strict=True):
@@ -143,6 +145,7 @@ class CalibrationService:
                 self.active.clear()
 
     def active_fit(self, device: str) -> StoredFit | None:
+        """The device's active fit (re-read when the store changed), or None."""
         self._refresh_if_store_changed()
         with self.lock:
             if device not in self.active:
@@ -155,6 +158,7 @@ class CalibrationService:
 
     # data path --------------------------------------------------------------------------------
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
+        """A mag/raw block: into the session if one is collecting, corrected if a fit is active."""
         parsed = keys.parse_device_key(self.ns, key)
         if parsed is None:
             raise ValueError(f"unexpected key {key}")
@@ -185,6 +189,7 @@ class CalibrationService:
         self.service.count("corrected_samples", len(block))
 
     def on_imu(self, key: str, block: messages.ImuBlock) -> None:
+        """An imu block: its accelerometer readings into the session if one is collecting."""
         parsed = keys.parse_device_key(self.ns, key)
         if parsed is None:
             return
@@ -202,6 +207,7 @@ class CalibrationService:
         return keys.validate_name(key[len(prefix) : -len(suffix)], "device name")
 
     def on_calibration_query(self, query: zenoh.Query) -> None:
+        """Reply the active fit, ``?version=N`` or ``?history`` (newest first)."""
         device = self._device_of(query, "/calibration")
         params = bus.query_params(query)
         key = keys.calibration(self.ns, device)
@@ -226,6 +232,7 @@ class CalibrationService:
         self.service.count("calibration_queries")
 
     def on_session_query(self, query: zenoh.Query) -> None:
+        """Run one session action (start, status, stop, cancel, import); reply JSON."""
         device = self._device_of(query, "/calibration/session")
         params = bus.query_params(query)
         action = params.get("action", "status")
