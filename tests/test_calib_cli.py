@@ -109,6 +109,7 @@ def test_refused_set_exits_non_zero_with_the_reason(tmp_path):
     assert result.stdout == ""
 
 
+@pytest.mark.data
 def test_mt_byte_log_is_read_and_too_short_is_refused():
     path = shared_data_path("xsens/mtig710-float32-mag/output.bin")
     result = run_fit(str(path))
