@@ -142,9 +142,10 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
+        reason = str(exc).split("  at /")[0].strip().rstrip(".!")
         raise BusUnavailable(
             f"cannot open the zenoh session (connect {endpoints(conf)}, listen "
-            f"{endpoints(conf, 'listen')}): {exc}; is `magstep router` or `magstep up` running?"
+            f"{endpoints(conf, 'listen')}): {reason}; is `magstep router` or `magstep up` running?"
         ) from None
 
 

@@ -167,13 +167,20 @@ def test_bad_arguments(tmp_path, full_set):
     assert "no MTData2 frame with MagneticField" in corrupt.stderr
 
 
-def write_recording(tmp_path, data, device="rec1", with_imu=True):
+def write_recording(tmp_path, data, device="rec1", with_imu=True, garbage=False):
     from common import keys, messages
     from services.recorder.mcapio import RecordingWriter
-    from services.recorder.schemas import schema_for
+    from services.recorder.schemas import RAW_KIND, schema_for
 
     out = tmp_path / "rec"
     with RecordingWriter(out) as writer:
+        if garbage:
+            for key in (keys.mag_raw("magstep", device), keys.imu("magstep", device)):
+                for junk in (
+                    b"\xc1junk",
+                    messages.encode(messages.Status("x", "y", "h", 1, 0.0, 0.0, {})),
+                ):
+                    writer.write(key, schema_for(RAW_KIND), junk, 1, 1)  # fmt: skip
         for start in range(0, len(data.mag), 100):
             rows = slice(start, start + 100)
             n = len(data.mag[rows])
@@ -204,3 +211,17 @@ def test_fit_a_recording_with_accelerometer(tmp_path):
     assert np.linalg.norm(np.array(out["hard_iron"]) - b) < 0.5
     wrong = run_fit(str(path), "--dev", "nobody")
     assert wrong.returncode == 2 and "no mag/raw of device 'nobody'" in wrong.stderr
+
+
+def test_fit_a_recording_skips_payloads_recorded_raw(tmp_path):
+    rng = np.random.default_rng(23)
+    b, f = syn.random_distortion(rng)
+    data = syn.synthetic_set(syn.tilted_rotations(rng, 3000, 40.0), rng, b, f)
+    clean = json.loads(run_fit(str(write_recording(tmp_path / "a", data)), "--field-ut", "50",
+                               "--json").stdout)  # fmt: skip
+    path = write_recording(tmp_path / "b", data, garbage=True)
+    result = run_fit(str(path), "--field-ut", "50", "--json")
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["quality"]["sample_count"] == clean["quality"]["sample_count"] == 3000
+    np.testing.assert_allclose(out["hard_iron"], clean["hard_iron"])

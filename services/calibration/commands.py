@@ -27,11 +27,9 @@ class QueryFailed(RuntimeError):
 
 
 def _session(args: argparse.Namespace):
-    import zenoh
-
     from common import bus
 
-    return zenoh.open(bus.config_from_args(args, default_mode="client"))
+    return bus.open_session(bus.config_from_args(args, default_mode="client"))
 
 
 def _get(session, selector: str, payload: bytes | None = None, timeout_s: float = QUERY_TIMEOUT_S):

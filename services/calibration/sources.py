@@ -116,17 +116,10 @@ def read_mt_log(path: Path) -> SampleSet:
 def read_recording(path: Path, device: str | None = None) -> SampleSet:
     """mag/raw (and imu, matched by packet counter) of one device from an MCAP recording."""
     from common import messages
-    from services.recorder.mcapio import RecordingReader
+    from services.recorder.mcapio import read_device_blocks
 
-    mags: dict[str, list[messages.MagBlock]] = {}
-    imus: dict[str, list[messages.ImuBlock]] = {}
-    for record in RecordingReader(path).messages():
-        if record.topic.endswith("/mag/raw"):
-            block = messages.decode(record.data, "mag")
-            mags.setdefault(block.device, []).append(block)
-        elif record.topic.endswith("/imu"):
-            block = messages.decode(record.data, "imu")
-            imus.setdefault(block.device, []).append(block)
+    found, _skipped = read_device_blocks(path, {"mag/raw": "mag", "imu": "imu"})
+    mags, imus = found["mag/raw"], found["imu"]
     if not mags:
         raise SourceError(f"{path}: the recording holds no mag/raw messages")
     if device is None:

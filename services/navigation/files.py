@@ -171,33 +171,19 @@ def read_mcap_recording(path: str | pathlib.Path, device: str | None = None) -> 
     """imu blocks of one device (the first seen, unless named) from an MCAP recording, with its
     mag/corrected samples matched by packet counter when the recording has them."""
     from common import messages
-    from services.recorder.mcapio import RecordingReader
+    from services.recorder.mcapio import read_device_blocks
 
     try:
-        reader = RecordingReader(path)
+        found, _skipped = read_device_blocks(path, {"imu": "imu", "mag/corrected": "mag"})
     except ValueError as exc:
         raise InputError(str(exc)) from exc
-    imu_blocks, mag_by_counter = [], {}
-    for record in reader.messages():
-        parts = record.topic.split("/")
-        if len(parts) < 4 or parts[1] != "dev":
-            continue
-        dev, stream = parts[2], "/".join(parts[3:])
-        if stream not in ("imu", "mag/corrected"):
-            continue
-        if device is None and stream == "imu":
-            device = dev
-        if dev != device:
-            continue
-        try:
-            block = messages.decode(record.data, "imu" if stream == "imu" else "mag")
-        except messages.PayloadError:
-            continue
-        if stream == "imu":
-            imu_blocks.append(block)
-        else:
-            for counter, field in zip(block.counter, block.magnetic_field, strict=True):
-                mag_by_counter[int(counter)] = field
+    if device is None and found["imu"]:
+        device = next(iter(found["imu"]))
+    imu_blocks = found["imu"].get(device, [])
+    mag_by_counter = {}
+    for block in found["mag/corrected"].get(device, []):
+        for counter, field in zip(block.counter, block.magnetic_field, strict=True):
+            mag_by_counter[int(counter)] = field
     if not imu_blocks:
         raise InputError(f"{path}: no imu messages in the recording")
     imu = messages.concatenate(imu_blocks)

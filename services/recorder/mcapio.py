@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import zstandard
 from mcap.data_stream import RecordBuilder
@@ -636,6 +636,32 @@ class RecordingReader:
                 publish_time_ns=record.publish_time,
                 sequence=record.sequence,
             )
+
+
+def read_device_blocks(
+    path: str | os.PathLike[str], kinds: dict[str, str]
+) -> tuple[dict[str, dict[str, list[Any]]], int]:
+    """Decoded messages of device streams in a recording, for offline tools.
+
+    ``kinds`` maps a stream (``imu``, ``mag/raw``, ...) to its message KIND. Returns
+    ``{stream: {device: [message, ...]}}`` in file order (devices in the order first seen) and the
+    number of payloads on those streams that do not decode (recorded raw): skipped, not fatal.
+    """
+    from common import messages
+
+    found: dict[str, dict[str, list[Any]]] = {stream: {} for stream in kinds}
+    skipped = 0
+    for record in RecordingReader(path).messages():
+        parts = record.topic.split("/", 3)
+        if len(parts) < 4 or parts[1] != "dev" or parts[3] not in kinds:
+            continue
+        try:
+            message = messages.decode(record.data, kinds[parts[3]])
+        except messages.PayloadError:
+            skipped += 1
+            continue
+        found[parts[3]].setdefault(parts[2], []).append(message)
+    return found, skipped
 
 
 @dataclass(frozen=True)
