@@ -4,25 +4,29 @@ separate processes on loopback ports."""
 
 from __future__ import annotations
 
-import itertools
 import json
-import os
 import pathlib
 import shutil
-import signal
 import subprocess
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import PROJECT_ROOT, free_port, magstep_command, start_magstep, wait_until
+from conftest import PROJECT_ROOT, free_port, magstep_command, wait_until
+from deployment import (
+    ZENOH_DIR,
+    ProcessGroup,
+    json_lines,
+    localise,
+    run_status,
+    services_listed,
+)
 
 from common import bus, messages
 
 pytestmark = pytest.mark.e2e
 
-ZENOH_DIR = PROJECT_ROOT / "deploy" / "zenoh"
 MAKE_CERTS = PROJECT_ROOT / "deploy" / "certs" / "make-certs.sh"
 CONFIGS = sorted(p.name for p in ZENOH_DIR.glob("*.json5"))
 TLS_CONFIGS = [n for n in CONFIGS if "tls" in n]
@@ -32,109 +36,12 @@ NEEDS_OPENSSL = pytest.mark.skipif(
     reason="openssl is not installed (apt-get install openssl): make-certs.sh needs it",
 )
 
-_copies = itertools.count()
-
-# What a deployment edits, and what a test on this machine puts instead.
-PLACEHOLDERS = {
-    "router.site.example:7447": "127.0.0.1:{port}",
-    "0.0.0.0:7447": "127.0.0.1:{port}",
-    "127.0.0.1:7447": "127.0.0.1:{port}",
-    "tcp/0.0.0.0:0": "tcp/127.0.0.1:0",
-}
-
-
-def localise(
-    name: str,
-    out_dir: pathlib.Path,
-    port: int,
-    certs: pathlib.Path | None = None,
-    users: pathlib.Path | None = None,
-    replace: dict[str, str] | None = None,
-) -> pathlib.Path:
-    """A copy of deploy/zenoh/NAME with the router on 127.0.0.1:PORT and the given cert and user
-    files; fails if anything that points off this machine or into /etc is left."""
-    text = (ZENOH_DIR / name).read_text()
-    for placeholder, local in PLACEHOLDERS.items():
-        text = text.replace(placeholder, local.format(port=port))
-    if certs is not None:
-        text = text.replace("/etc/magstep/certs", str(certs))
-    if users is not None:
-        text = text.replace("/etc/magstep/users.txt", str(users))
-    for old, new in (replace or {}).items():
-        assert old in text, f"{name} no longer contains {old!r}"
-        text = text.replace(old, new)
-    body = "\n".join(line.split("//")[0] for line in text.splitlines())
-    for left in ("router.site.example", "0.0.0.0", "/etc/magstep"):
-        assert left not in body, f"{name}: {left} left after localising"
-    out = out_dir / f"{pathlib.Path(name).stem}-{port}-{next(_copies)}.json5"
-    out.write_text(text)
-    return out
-
-
-def run_status(config: pathlib.Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        magstep_command("status", "--config", str(config), "--json", *extra),
-        cwd=PROJECT_ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-
-
-def services_listed(config: pathlib.Path) -> set[str]:
-    out = run_status(config)
-    return {e["service"] for e in json.loads(out.stdout)} if out.returncode == 0 else set()
-
-
-class Processes:
-    """Processes started by a test, each in its own group, all stopped at the end."""
-
-    def __init__(self, tmp_path: pathlib.Path) -> None:
-        self.tmp_path = tmp_path
-        self.procs: list[subprocess.Popen] = []
-
-    def magstep(self, label: str, *args: str) -> subprocess.Popen:
-        proc = start_magstep(*args, log_path=self.tmp_path / f"{label}.log")
-        self.procs.append(proc)
-        return proc
-
-    def tap(self, label: str, *args: str) -> tuple[subprocess.Popen, pathlib.Path]:
-        out = self.tmp_path / f"{label}.out"
-        with open(out, "wb") as stdout, open(self.tmp_path / f"{label}.log", "wb") as stderr:
-            proc = subprocess.Popen(
-                magstep_command("tap", *args),
-                cwd=PROJECT_ROOT,
-                stdout=stdout,
-                stderr=stderr,
-                start_new_session=True,
-            )
-        self.procs.append(proc)
-        return proc, out
-
-    def log(self, label: str) -> str:
-        path = self.tmp_path / f"{label}.log"
-        return path.read_text() if path.exists() else ""
-
-    def stop(self) -> None:
-        for proc in self.procs:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(10)
-
 
 @pytest.fixture
 def processes(tmp_path):
-    procs = Processes(tmp_path)
+    procs = ProcessGroup(tmp_path, grace_s=10)
     yield procs
     procs.stop()
-
-
-def tap_lines(path: pathlib.Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
 def imu_block(device: str, counters: list[int]) -> messages.ImuBlock:
@@ -279,7 +186,7 @@ def test_tls_router_and_a_service_meet_and_a_client_without_the_ca_is_refused(
     # A client-mode service exits when no router answers: start it once the router is up.
     up = wait_until(lambda: "router" in services_listed(client), 120)
     assert up, f"no TLS router: {run_status(client)} {processes.log('router')}"
-    processes.tap("tap", "--config", str(client), "magstep/dev/**")
+    processes.start("tap", magstep_command("tap", "--config", str(client), "magstep/dev/**"))
     both = wait_until(lambda: {"router", "tap"} <= services_listed(client), 120)
     assert both, f"router and tap not both listed: {run_status(client)} {processes.log('router')}"
 
@@ -302,10 +209,7 @@ def test_tls_router_and_a_service_meet_and_a_client_without_the_ca_is_refused(
             replace={f"{certs}/client.pem": f"{stranger}/client.pem",
                      f"{certs}/client-key.pem": f"{stranger}/client-key.pem"},
         )  # fmt: skip
-    for why, config in refused.items():
-        out = run_status(config)
-        assert out.returncode != 0, f"{why}: status connected: {out.stdout}"
-        assert "cannot reach the bus" in out.stderr, f"{why}: {out.stderr}"
+    assert_refused(refused)
     assert "router" in services_listed(client), "the router went down after refusing clients"
 
 
@@ -326,26 +230,37 @@ def client_as(tmp_path, port, user, password) -> pathlib.Path:
     )  # fmt: skip
 
 
-def test_usrpwd_router_admits_the_right_password_only(tmp_path, processes):
+def start_password_router(
+    name: str, tmp_path: pathlib.Path, processes: ProcessGroup
+) -> tuple[int, pathlib.Path]:
+    """Start `magstep router` with deploy/zenoh/NAME and the example users on a free port, and wait
+    until the observer lists it; returns the port and the observer's client config."""
     users = users_file(tmp_path)
     port = free_port()
     processes.magstep(
-        "router",
-        "router",
-        "--config",
-        str(localise("router-usrpwd.json5", tmp_path, port, users=users)),
+        "router", "router", "--config", str(localise(name, tmp_path, port, users=users))
     )
-    good = localise("client-usrpwd.json5", tmp_path, port)
-    assert wait_until(lambda: "router" in services_listed(good), 120), processes.log("router")
+    observer = client_as(tmp_path, port, "observer", "change-me-observer")
+    assert wait_until(lambda: "router" in services_listed(observer), 120), processes.log("router")
+    return port, observer
+
+
+def assert_refused(refused: dict[str, pathlib.Path]) -> None:
+    """`magstep status` with each config (by why it must fail) cannot reach the bus."""
+    for why, config in refused.items():
+        out = run_status(config)
+        assert out.returncode != 0, f"{why}: status connected: {out.stdout}"
+        assert "cannot reach the bus" in out.stderr, f"{why}: {out.stderr}"
+
+
+def test_usrpwd_router_admits_the_right_password_only(tmp_path, processes):
+    port, good = start_password_router("router-usrpwd.json5", tmp_path, processes)
     refused = {
         "wrong password": client_as(tmp_path, port, "observer", "not-the-password"),
         "unknown user": client_as(tmp_path, port, "intruder", "change-me-observer"),
         "no credentials": localise("client.json5", tmp_path, port),
     }
-    for why, config in refused.items():
-        out = run_status(config)
-        assert out.returncode != 0, f"{why}: status connected: {out.stdout}"
-        assert "cannot reach the bus" in out.stderr, f"{why}: {out.stderr}"
+    assert_refused(refused)
     assert "router" in services_listed(good)
 
 
@@ -359,17 +274,10 @@ def session_as(tmp_path, port, user) -> zenoh.Session:
 
 
 def test_acl_lets_each_service_put_its_own_streams_only(tmp_path, processes):
-    users = users_file(tmp_path)
-    port = free_port()
-    processes.magstep(
-        "router",
-        "router",
-        "--config",
-        str(localise("router-acl.json5", tmp_path, port, users=users)),
+    port, observer = start_password_router("router-acl.json5", tmp_path, processes)
+    tap, tap_out = processes.start(
+        "tap", magstep_command("tap", "--config", str(observer), "magstep/dev/**")
     )
-    observer = client_as(tmp_path, port, "observer", "change-me-observer")
-    assert wait_until(lambda: "router" in services_listed(observer), 120), processes.log("router")
-    tap, tap_out = processes.tap("tap", "--config", str(observer), "magstep/dev/**")
     both = wait_until(lambda: {"router", "tap"} <= services_listed(observer), 120)
     assert both, f"under the ACL, status does not list router and tap: {run_status(observer)}"
 
@@ -389,9 +297,9 @@ def test_acl_lets_each_service_put_its_own_streams_only(tmp_path, processes):
         acq_imu.put(messages.encode(imu_block("d1", [1, 2, 3])))
         cal_imu.put(messages.encode(imu_block("d1", [666])))
         cal_corrected.put(messages.encode(imu_block("d1", [7, 8])))
-        arrived = wait_until(lambda: len(tap_lines(tap_out)) >= 2, 120)
-        assert arrived, f"allowed puts did not arrive: {tap_lines(tap_out)} {processes.log('tap')}"
-        lines = tap_lines(tap_out)
+        arrived = wait_until(lambda: len(json_lines(tap_out)) >= 2, 120)
+        assert arrived, f"allowed puts did not arrive: {json_lines(tap_out)} {processes.log('tap')}"
+        lines = json_lines(tap_out)
         assert sorted((x["key"], x["counter"]) for x in lines) == [
             ("magstep/dev/d1/imu", [1, 2, 3]),
             ("magstep/dev/d1/mag/corrected", [7, 8]),
@@ -408,16 +316,7 @@ def test_acl_lets_each_service_put_its_own_streams_only(tmp_path, processes):
 
 
 def test_acl_keeps_observers_from_publishing_and_everyone_inside_the_namespace(tmp_path, processes):
-    users = users_file(tmp_path)
-    port = free_port()
-    processes.magstep(
-        "router",
-        "router",
-        "--config",
-        str(localise("router-acl.json5", tmp_path, port, users=users)),
-    )
-    observer = client_as(tmp_path, port, "observer", "change-me-observer")
-    assert wait_until(lambda: "router" in services_listed(observer), 120)
+    port, _ = start_password_router("router-acl.json5", tmp_path, processes)
     inside: list[bytes] = []
     outside: list[bytes] = []
     everything: list[bytes] = []
@@ -451,16 +350,7 @@ def test_acl_keeps_observers_from_publishing_and_everyone_inside_the_namespace(t
 
 
 def test_acl_lets_everyone_read_fits_and_only_the_operator_control_sessions(tmp_path, processes):
-    users = users_file(tmp_path)
-    port = free_port()
-    processes.magstep(
-        "router",
-        "router",
-        "--config",
-        str(localise("router-acl.json5", tmp_path, port, users=users)),
-    )
-    observer_conf = client_as(tmp_path, port, "observer", "change-me-observer")
-    assert wait_until(lambda: "router" in services_listed(observer_conf), 120)
+    port, _ = start_password_router("router-acl.json5", tmp_path, processes)
     fits = "magstep/dev/d1/calibration"
     control = "magstep/dev/d1/calibration/session"
     with (

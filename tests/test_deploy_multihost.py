@@ -10,57 +10,17 @@ import signal
 import subprocess
 
 import pytest
-from conftest import PROJECT_ROOT, free_port, magstep_command, wait_until
-from test_deploy import localise, run_status, services_listed
+from conftest import free_port, magstep_command, wait_until
+from deployment import SCRIPTS, ProcessGroup, json_lines, localise, run_status, services_listed
 
 pytestmark = pytest.mark.e2e
-
-SCRIPTS = PROJECT_ROOT / "deploy" / "multi-host"
-
-
-class Scripts:
-    def __init__(self, tmp_path):
-        self.tmp_path = tmp_path
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, label: str, argv: list[str], env: dict[str, str] | None = None):
-        out = self.tmp_path / f"{label}.out"
-        with open(out, "wb") as stdout, open(self.tmp_path / f"{label}.log", "wb") as stderr:
-            proc = subprocess.Popen(
-                argv,
-                cwd=PROJECT_ROOT,
-                stdout=stdout,
-                stderr=stderr,
-                env={**os.environ, "MAGSTEP": " ".join(magstep_command()), **(env or {})},
-                start_new_session=True,
-            )
-        self.procs.append(proc)
-        return proc, out
-
-    def log(self, label: str) -> str:
-        path = self.tmp_path / f"{label}.log"
-        return path.read_text() if path.exists() else ""
-
-    def stop(self) -> None:
-        for proc in reversed(self.procs):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(10)
 
 
 @pytest.fixture
 def scripts(tmp_path):
-    running = Scripts(tmp_path)
+    running = ProcessGroup(tmp_path, grace_s=20)
     yield running
     running.stop()
-
-
-def lines(path):
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
 def test_scripts_refuse_to_run_without_a_router_address():
@@ -87,7 +47,7 @@ def test_a_sensor_host_reaches_a_client_tap_through_the_router_host(tmp_path, sc
     )
     tap = scripts.procs[1]
     tap.wait(60)
-    received = lines(tmp_path / "tap.out")
+    received = json_lines(tmp_path / "tap.out")
     assert len(received) >= 3, scripts.log("sensor") + scripts.log("tap")
     assert {x["key"] for x in received} == {"magstep/dev/left-foot/imu"}
     assert all(x["type"] == "imu" and len(x["counter"]) >= 1 for x in received)

@@ -5,19 +5,17 @@ Needs root and `ip`; skipped otherwise."""
 
 from __future__ import annotations
 
-import json
 import os
+import pathlib
 import shutil
-import signal
 import subprocess
 
 import pytest
-from conftest import PROJECT_ROOT, magstep_command, wait_until
-from test_deploy import ZENOH_DIR
+from conftest import magstep_command, wait_until
+from deployment import SCRIPTS, ZENOH_DIR, ProcessGroup, json_lines, services_listed
 
 pytestmark = pytest.mark.e2e
 
-SCRIPTS = PROJECT_ROOT / "deploy" / "multi-host"
 SUBNET = "10.213.77"
 HOSTS = {"router": 1, "sensor": 2, "processing": 3}
 
@@ -82,47 +80,25 @@ def lan():
     net.destroy()
 
 
-class Hosts:
-    def __init__(self, net: Lan, tmp_path) -> None:
+class Hosts(ProcessGroup):
+    """Processes in the namespaces of a Lan."""
+
+    def __init__(self, net: Lan, tmp_path: pathlib.Path) -> None:
+        super().__init__(tmp_path, grace_s=20)
         self.net = net
-        self.tmp_path = tmp_path
-        self.procs: list[subprocess.Popen] = []
 
-    def run(self, host: str, label: str, argv: list[str], env: dict[str, str] | None = None):
-        out = self.tmp_path / f"{label}.out"
-        with open(out, "wb") as stdout, open(self.tmp_path / f"{label}.log", "wb") as stderr:
-            proc = subprocess.Popen(
-                ["ip", "netns", "exec", self.net.ns(host), *argv],
-                cwd=PROJECT_ROOT,
-                stdout=stdout,
-                stderr=stderr,
-                env={**os.environ, "MAGSTEP": " ".join(magstep_command()), **(env or {})},
-                start_new_session=True,
-            )
-        self.procs.append(proc)
-        return proc, out
+    def prefix(self, host: str) -> list[str]:
+        return ["ip", "netns", "exec", self.net.ns(host)]
 
-    def status(self, host: str, config) -> set[str]:
-        out = subprocess.run(
-            ["ip", "netns", "exec", self.net.ns(host),
-             *magstep_command("status", "--config", str(config), "--json")],
-            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
-        return {e["service"] for e in json.loads(out.stdout)} if out.returncode == 0 else set()
+    def run(
+        self, host: str, label: str, argv: list[str], env: dict[str, str] | None = None
+    ) -> tuple[subprocess.Popen, pathlib.Path]:
+        """Start ``argv`` on ``host``."""
+        return self.start(label, [*self.prefix(host), *argv], env)
 
-    def log(self, label: str) -> str:
-        path = self.tmp_path / f"{label}.log"
-        return path.read_text() if path.exists() else ""
-
-    def stop(self) -> None:
-        for proc in reversed(self.procs):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait(10)
+    def status(self, host: str, config: pathlib.Path) -> set[str]:
+        """The services `magstep status` lists from ``host``."""
+        return services_listed(config, prefix=self.prefix(host))
 
 
 @pytest.fixture
@@ -155,7 +131,7 @@ def test_router_sensor_and_processing_hosts_in_separate_network_namespaces(lan, 
         env={"ZENOH_CONFIG": str(client)},
     )  # fmt: skip
     tap.wait(120)
-    received = [json.loads(x) for x in tap_out.read_text().splitlines() if x.strip()]
+    received = json_lines(tap_out)
     assert len(received) >= 3, hosts.log("sensor") + hosts.log("tap")
     assert {x["key"] for x in received} == {"magstep/dev/left-foot/mag/raw"}
     assert {"router", "acquisition"} <= hosts.status("processing", client)
