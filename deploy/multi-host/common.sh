@@ -8,7 +8,9 @@
 deploy_dir=$(cd "$(dirname "$0")/.." && pwd)
 project_dir=$(dirname "$deploy_dir")
 
-if [ -z "${MAGSTEP:-}" ]; then
+# find_magstep: MAGSTEP as given, else `magstep` on PATH, else this checkout's .venv; exit 1 if none.
+find_magstep() {
+    [ -n "${MAGSTEP:-}" ] && return
     if command -v magstep >/dev/null 2>&1; then
         MAGSTEP=magstep
     elif [ -x "$project_dir/.venv/bin/magstep" ]; then
@@ -17,7 +19,7 @@ if [ -z "${MAGSTEP:-}" ]; then
         echo "$0: no magstep command (install magstep or set MAGSTEP)" >&2
         exit 1
     fi
-fi
+}
 
 # router_endpoint ADDRESS: "host", "host:port" or a full endpoint "tls/host:port".
 router_endpoint() {
@@ -38,4 +40,20 @@ wait_for_router() {
         fi
         sleep 1
     done
+}
+
+# connect_to_router USAGE ARG...: exit 2 printing USAGE unless ARG... starts with a router address;
+# else set endpoint from it and config (ZENOH_CONFIG, default deploy/zenoh/client.json5), and wait
+# for the router.
+connect_to_router() {
+    usage=$1
+    shift
+    if [ $# -lt 1 ]; then
+        echo "usage: $0 $usage" >&2
+        exit 2
+    fi
+    find_magstep
+    endpoint=$(router_endpoint "$1")
+    config=${ZENOH_CONFIG:-$deploy_dir/zenoh/client.json5}
+    wait_for_router "$endpoint" "$config"
 }

@@ -7,17 +7,11 @@
 # in logs/. Stops all three on SIGINT or SIGTERM. ROUTER_ADDRESS as for sensor-host.sh.
 # SERVICES: which to run (default "calibration navigation recorder").
 set -eu
-if [ $# -lt 1 ]; then
-    echo "usage: $0 ROUTER_ADDRESS [DATA_DIR]" >&2
-    exit 2
-fi
 . "$(dirname "$0")/common.sh"
+connect_to_router "ROUTER_ADDRESS [DATA_DIR]" "$@"
 
-endpoint=$(router_endpoint "$1")
-config=${ZENOH_CONFIG:-$deploy_dir/zenoh/client.json5}
 data=${2:-./magstep-data}
 mkdir -p "$data/logs" "$data/mcap"
-wait_for_router "$endpoint" "$config"
 
 pids=""
 stop() {

@@ -8,6 +8,7 @@
 # endpoints are replaced by LISTEN_ENDPOINT when one is given.
 set -eu
 . "$(dirname "$0")/common.sh"
+find_magstep
 
 config=${ROUTER_CONFIG:-$deploy_dir/zenoh/router.json5}
 if [ $# -ge 1 ]; then

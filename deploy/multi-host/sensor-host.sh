@@ -8,16 +8,10 @@
 # `emulate` (an emulated MTi, to try the set-up without hardware) or replay:FILE.
 # NAME: the device name in the keys (default: the MTi's DeviceID).
 set -eu
-if [ $# -lt 1 ]; then
-    echo "usage: $0 ROUTER_ADDRESS [DEVICE [NAME]]" >&2
-    exit 2
-fi
 . "$(dirname "$0")/common.sh"
+connect_to_router "ROUTER_ADDRESS [DEVICE [NAME]]" "$@"
 
-endpoint=$(router_endpoint "$1")
-config=${ZENOH_CONFIG:-$deploy_dir/zenoh/client.json5}
 device=${2:-serial:///dev/ttyUSB0}
-wait_for_router "$endpoint" "$config"
 if [ $# -ge 3 ]; then
     exec $MAGSTEP acquire --config "$config" --connect "$endpoint" --device "$device" --name "$3"
 fi
