@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import subprocess
 import threading
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -31,21 +34,45 @@ def imu_block(t, acc, gyr, start, device="foot1"):
     )
 
 
-def test_service_navigates_published_walk(tmp_path):
+class Poses:
+    """Pose blocks received by a subscriber, decoded, under a lock."""
+
+    def __init__(self) -> None:
+        self.blocks: list[messages.PoseBlock] = []
+        self.lock = threading.Lock()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.blocks.append(messages.decode(bus.sample_bytes(sample), "pose"))
+
+    def reached(self, t_device: float) -> bool:
+        """Whether a pose at device time ``t_device`` or later has arrived."""
+        with self.lock:
+            return any(p.t_device[-1] >= t_device for p in self.blocks)
+
+
+@contextlib.contextmanager
+def navigation_service(tmp_path) -> Iterator[tuple[str, subprocess.Popen]]:
+    """A router and `magstep navigate serve` on a free loopback port; yields the endpoint and the
+    navigation process, both SIGTERMed at the end."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
     nav = start_magstep("navigate", "serve", "--connect", endpoint, log_path=tmp_path / "nav.log")
-    t, acc, gyr = walk_like(n_steps=5)
-    poses: list[messages.PoseBlock] = []
-    lock = threading.Lock()
-
-    def on_pose(sample):
-        with lock:
-            poses.append(messages.decode(bus.sample_bytes(sample), "pose"))
-
     try:
+        yield endpoint, nav
+    finally:
+        for proc in (nav, router):
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(10)
+
+
+def test_service_navigates_published_walk(tmp_path):
+    t, acc, gyr = walk_like(n_steps=5)
+    received = Poses()
+    with navigation_service(tmp_path) as (endpoint, nav):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
-            session.declare_subscriber("magstep/dev/*/pose", on_pose)
+            session.declare_subscriber("magstep/dev/*/pose", received.on_sample)
             pub = bus.declare_publisher(session, "magstep/dev/foot1/imu")
             assert wait_until(lambda: pub.matching_status.matching, 90), (
                 tmp_path / "nav.log"
@@ -58,19 +85,12 @@ def test_service_navigates_published_walk(tmp_path):
             later = t[-1] + 10.0 + t[:400]
             pub.put(messages.encode(imu_block(later, acc[:400], gyr[:400], len(t))))
 
-            def done():
-                with lock:
-                    return any(p.t_device[-1] >= later[-40] for p in poses)
-
-            assert wait_until(done, 90), (tmp_path / "nav.log").read_text()
+            assert wait_until(lambda: received.reached(later[-40]), 90), (
+                tmp_path / "nav.log"
+            ).read_text()
         assert nav.poll() is None, "navigation died"
-    finally:
-        for proc in (nav, router):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(10)
-    with lock:
-        all_poses = messages.concatenate(poses)
+    poses = received.blocks
+    all_poses = messages.concatenate(poses)
     before = all_poses.t_device <= t[-1]
     expected = navigate(t, acc, gyr)
     offline_at = {round(float(x), 9): i for i, x in enumerate(expected.t)}
@@ -99,19 +119,10 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
 
     truth = walk_rectangle(10.0, 5.0, laps=1, rate_hz=100.0)
     data = simulate(truth, ImuModel.mti_g710(), MagnetometerModel(noise_ut=0.3), seed=5)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
-    nav = start_magstep("navigate", "serve", "--connect", endpoint, log_path=tmp_path / "nav.log")
-    poses: list[messages.PoseBlock] = []
-    lock = threading.Lock()
-
-    def on_pose(sample):
-        with lock:
-            poses.append(messages.decode(bus.sample_bytes(sample), "pose"))
-
-    try:
+    received = Poses()
+    with navigation_service(tmp_path) as (endpoint, _):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
-            session.declare_subscriber("magstep/dev/foot2/pose", on_pose)
+            session.declare_subscriber("magstep/dev/foot2/pose", received.on_sample)
             imu_pub = bus.declare_publisher(session, "magstep/dev/foot2/imu")
             mag_pub = bus.declare_publisher(session, "magstep/dev/foot2/mag/corrected")
             assert wait_until(lambda: imu_pub.matching_status.matching, 90)
@@ -127,11 +138,9 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
                 imu_pub.put(messages.encode(
                     imu_block(data.t[s], data.acc[s], data.gyr[s], i, device="foot2")))  # fmt: skip
 
-            def done():
-                with lock:
-                    return any(p.t_device[-1] >= data.t[-60] for p in poses)
-
-            assert wait_until(done, 90), (tmp_path / "nav.log").read_text()
+            assert wait_until(lambda: received.reached(data.t[-60]), 90), (
+                tmp_path / "nav.log"
+            ).read_text()
 
             def status():
                 replies = list(session.get("magstep/status/navigation/*", timeout=10.0))
@@ -142,17 +151,11 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
 
             answer = wait_until(status, 30)
             assert answer is not None
-    finally:
-        for proc in (nav, router):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(10)
     device = answer.details["devices"]["foot2"]
     assert device["mag_used"] >= 5 and device["heading_from_mag"] and device["mag_aided"]
     assert answer.counters["poses"] > 100 and answer.counters["devices"] == 1
-    with lock:
-        merged = messages.concatenate(poses)
-        aided = [p.mag_aided for p in poses]
+    merged = messages.concatenate(received.blocks)
+    aided = [p.mag_aided for p in received.blocks]
     assert sum(aided) > 0.9 * len(aided)
     assert merged.heading_update.sum() >= 5
     assert np.linalg.norm(merged.position[-1, :2] - truth.position[-1, :2]) < 0.5
