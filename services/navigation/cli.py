@@ -11,7 +11,10 @@ log = logging.getLogger("magstep.navigation")
 
 
 def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options shared by the offline and live navigator (the defaults serve every recording)."""
+    """Input units and filter options, shared by the offline and live navigator and the report
+    (the defaults serve every recording)."""
+    parser.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
+    parser.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
     group = parser.add_argument_group("filter")
     group.add_argument(
         "--detector", choices=("shoe", "angular_rate", "moving_variance"), default="shoe"
@@ -122,8 +125,6 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     nav.add_argument("--mag", action="store_true", help="magnetometer heading updates")
     nav.add_argument("--out", metavar="TRACK.csv", help="write the track")
     nav.add_argument("--json", action="store_true", help="print the summary as JSON")
-    nav.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
-    nav.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
     add_filter_arguments(nav)
     try:
         from services.navigation.service import add_service_arguments
@@ -140,7 +141,5 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     rep.add_argument("--out", metavar="PNG", help="output path (default FILE stem + .nav.png)")
     rep.add_argument("--truth", metavar="CSV", help="truth t,x,y (default NAME.truth.csv)")
     rep.add_argument("--calibration", metavar="JSON", help="a fit from `magstep calib fit --json`")
-    rep.add_argument("--acc-unit", choices=("m/s2", "g"), default="m/s2")
-    rep.add_argument("--gyro-unit", choices=("rad/s", "deg/s"), default="rad/s")
     add_filter_arguments(rep)
     rep.set_defaults(func=_report_nav)

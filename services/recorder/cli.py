@@ -13,18 +13,31 @@ from services.recorder import mcapio
 log = logging.getLogger("magstep.recorder")
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
+def _positive(kind: type[int] | type[float]):
+    """An argparse type: ``kind`` of the text, refused unless greater than zero."""
+
+    def parse(text: str) -> int | float:
+        value = kind(text)
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
+_RECORD_BOUNDS = (
+    ("--chunk-bytes", int, mcapio.DEFAULT_CHUNK_BYTES,
+     "close a chunk at this many bytes (default 1 MiB)"),
+    ("--chunk-seconds", float, mcapio.DEFAULT_CHUNK_SECONDS,
+     "close a chunk at this age (default 1 s: a crash loses at most this)"),
+    ("--rotate-bytes", int, mcapio.DEFAULT_ROTATE_BYTES,
+     "start a new file at this size (default 1 GiB)"),
+    ("--rotate-seconds", float, mcapio.DEFAULT_ROTATE_SECONDS,
+     "start a new file at this age (default 3600 s)"),
+    ("--queue", int, 4096, "samples held before publishers are made to wait (default 256)"),
+)  # fmt: skip
+"""Bounds of `magstep record`: flag, type (the value must be positive), default, help."""
 
 
 def _rate(text: str) -> float | None:
@@ -48,36 +61,8 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     )
     record.add_argument("--out", type=Path, help="folder for the MCAP files")
     record.add_argument("--keys", default=None, help="key expression (default {ns}/**)")
-    record.add_argument(
-        "--chunk-bytes",
-        type=_positive_int,
-        default=mcapio.DEFAULT_CHUNK_BYTES,
-        help="close a chunk at this many bytes (default 1 MiB)",
-    )
-    record.add_argument(
-        "--chunk-seconds",
-        type=_positive_float,
-        default=mcapio.DEFAULT_CHUNK_SECONDS,
-        help="close a chunk at this age (default 1 s: a crash loses at most this)",
-    )
-    record.add_argument(
-        "--rotate-bytes",
-        type=_positive_int,
-        default=mcapio.DEFAULT_ROTATE_BYTES,
-        help="start a new file at this size (default 1 GiB)",
-    )
-    record.add_argument(
-        "--rotate-seconds",
-        type=_positive_float,
-        default=mcapio.DEFAULT_ROTATE_SECONDS,
-        help="start a new file at this age (default 3600 s)",
-    )
-    record.add_argument(
-        "--queue",
-        type=_positive_int,
-        default=4096,
-        help="samples held before publishers are made to wait (default 256)",
-    )
+    for flag, kind, default, text in _RECORD_BOUNDS:
+        record.add_argument(flag, type=_positive(kind), default=default, help=text)
     record.add_argument("--fsync", action="store_true", help="fsync every closed chunk")
     add_service_arguments(record)
     record.set_defaults(func=_record)
