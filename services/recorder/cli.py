@@ -99,21 +99,25 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     export.set_defaults(func=_export)
 
 
+def _refuse(command: str, reason: object) -> int:
+    """Say on stderr why `magstep COMMAND` cannot run; the exit status of a usage error."""
+    print(f"magstep {command}: {reason}", file=sys.stderr)
+    return 2
+
+
 def _record(args: argparse.Namespace) -> int:
     from services.recorder import service
     from services.runtime import Service
 
     if args.out is None:
-        print("magstep record: --out DIR is required", file=sys.stderr)
-        return 2
+        return _refuse("record", "--out DIR is required")
     import zenoh
 
     try:
         rec = Service(service.SERVICE_NAME, args)
         key_expr = str(zenoh.KeyExpr(args.keys or keys.everything(rec.namespace)))
     except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
-        print(f"magstep record: {exc}", file=sys.stderr)
-        return 2
+        return _refuse("record", exc)
     return service.run(
         rec,
         args.out,
@@ -130,14 +134,12 @@ def _record(args: argparse.Namespace) -> int:
 def _recover(args: argparse.Namespace) -> int:
     source: Path = args.file
     if not source.is_file():
-        print(f"magstep record recover: no such file {source}", file=sys.stderr)
-        return 2
+        return _refuse("record recover", f"no such file {source}")
     target = args.output or source.with_name(source.stem + ".recovered.mcap")
     try:
         report = mcapio.recover(source, target)
     except (mcapio.RecordingFormatError, ValueError, OSError) as exc:
-        print(f"magstep record recover: {exc}", file=sys.stderr)
-        return 2
+        return _refuse("record recover", exc)
     state = "complete" if report.complete else f"cut at byte {report.stopped_at} ({report.reason})"
     print(f"{target}: {report.messages} messages from {report.chunks} chunks; source {state}")
     return 0
@@ -150,8 +152,7 @@ def _replay(args: argparse.Namespace) -> int:
     from services.runtime import Service
 
     if not args.file.is_file():
-        print(f"magstep replay: no such file {args.file}", file=sys.stderr)
-        return 2
+        return _refuse("replay", f"no such file {args.file}")
     namespace = args.namespace
     try:
         if namespace is not None:
@@ -162,8 +163,7 @@ def _replay(args: argparse.Namespace) -> int:
         args.namespace = namespace or keys.DEFAULT_NAMESPACE
         config = bus.config_from_args(args)
     except (ValueError, FileNotFoundError, zenoh.ZError, mcapio.RecordingFormatError) as exc:
-        print(f"magstep replay: {exc}", file=sys.stderr)
-        return 2
+        return _refuse("replay", exc)
     with Service("replay", args, config=config) as svc:
         assert svc.session is not None
         result = replay.replay(
@@ -183,13 +183,11 @@ def _export(args: argparse.Namespace) -> int:
     from services.recorder import export
 
     if not args.file.is_file():
-        print(f"magstep export: no such file {args.file}", file=sys.stderr)
-        return 2
+        return _refuse("export", f"no such file {args.file}")
     try:
         result = export.export_csv(args.file, args.csv, progress=sys.stderr.isatty())
     except (mcapio.RecordingFormatError, OSError) as exc:
-        print(f"magstep export: {exc}", file=sys.stderr)
-        return 2
+        return _refuse("export", exc)
     for path, count in sorted(result.files.items()):
         print(f"{path}: {count} rows")
     return 0
