@@ -9,6 +9,7 @@ from pathlib import Path
 
 from common import bus, keys
 from services.recorder import mcapio
+from services.recorder.service import DEFAULT_QUEUE
 
 log = logging.getLogger("magstep.recorder")
 
@@ -35,7 +36,8 @@ _RECORD_BOUNDS = (
      "start a new file at this size (default 1 GiB)"),
     ("--rotate-seconds", float, mcapio.DEFAULT_ROTATE_SECONDS,
      "start a new file at this age (default 3600 s)"),
-    ("--queue", int, 4096, "samples held before publishers are made to wait (default 256)"),
+    ("--queue", int, DEFAULT_QUEUE,
+     f"samples held before publishers are made to wait (default {DEFAULT_QUEUE})"),
 )  # fmt: skip
 """Bounds of `magstep record`: flag, type (the value must be positive), default, help."""
 
