@@ -9,6 +9,7 @@ import re
 import subprocess
 
 import numpy as np
+import pytest
 from conftest import PROJECT_ROOT, magstep_command, shared_data_path
 
 from common.calibration import calibrate, given_field
@@ -69,14 +70,52 @@ def test_report_on_real_walk_without_magnetometer(tmp_path):
     assert end_errors(result.stdout)["INS/ZUPT"] < 0.15
 
 
-def test_report_bad_inputs(tmp_path):
-    missing = report(str(tmp_path / "none.csv"))
-    assert missing.returncode != 0 and "no such file" in missing.stderr
-    walk = tmp_path / "w.csv"
+def static_walk_csv(tmp_path) -> str:
+    """100 samples at rest with a magnetometer, as walk.csv in tmp_path."""
+    walk = tmp_path / "walk.csv"
     rows = np.column_stack([np.arange(100) / 100.0, np.tile([0, 0, 9.81, 0, 0, 0, 1, 0, 0],
                                                             (100, 1))])  # fmt: skip
     np.savetxt(walk, rows, delimiter=",", header="t,ax,ay,az,gx,gy,gz,mx,my,mz", comments="")
+    return str(walk)
+
+
+def test_report_bad_inputs(tmp_path):
+    missing = report(str(tmp_path / "none.csv"))
+    assert missing.returncode != 0 and "no such file" in missing.stderr
     (tmp_path / "bad.json").write_text('{"hard_iron": [1, 2]}')
-    bad = report(str(walk), "--calibration", str(tmp_path / "bad.json"))
+    bad = report(static_walk_csv(tmp_path), "--calibration", str(tmp_path / "bad.json"))
     assert bad.returncode != 0 and "not a usable calibration" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize(
+    "truth, message",
+    [
+        (None, "no such file"),
+        ("t,x,y\n0,0,0\n0.5,oops,0\n", "not a truth table t,x,y of numbers"),
+        ("t,x\n0,0\n0.5,1\n", "a truth table needs at least 2 rows of t,x,y"),
+        ("t,x,y\n0,0,0\n", "a truth table needs at least 2 rows of t,x,y"),
+        ("t,x,y\n50,0,0\n60,1,1\n", "do not overlap the recording's"),
+    ],
+    ids=["missing", "not-numbers", "two-columns", "one-row", "no-overlap"],
+)
+def test_report_refuses_a_bad_truth_file_naming_it(tmp_path, truth, message):
+    path = tmp_path / "given.truth.csv"
+    if truth is not None:
+        path.write_text(truth)
+    out = tmp_path / "w.png"
+    result = report(static_walk_csv(tmp_path), "--truth", str(path), "--out", str(out))
+    assert result.returncode == 2, result.stdout
+    assert "given.truth.csv" in result.stderr and message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]"], ids=["not-json", "not-an-object"])
+def test_report_refuses_a_bad_recording_description_naming_it(tmp_path, text):
+    walk = static_walk_csv(tmp_path)
+    (tmp_path / "walk.json").write_text(text)
+    result = report(walk, "--out", str(tmp_path / "w.png"))
+    assert result.returncode == 2, result.stdout
+    assert "walk.json" in result.stderr and "JSON description" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr

@@ -46,6 +46,19 @@ def _calibrated(args, recording) -> tuple[np.ndarray | None, dict, str]:
     return cal.apply(recording.mag), field, f"calibrated magnetometer ({source})"
 
 
+def _read_meta(path: pathlib.Path) -> dict:
+    """The recording's JSON description next to it (axes, kind of truth), or {} when absent."""
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a JSON description of the recording ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: a JSON description must be an object, not {type(meta).__name__}")
+    return meta
+
+
 def write_report(args: argparse.Namespace) -> int:
     """Entry point; returns the exit status."""
     import matplotlib
@@ -79,22 +92,26 @@ def write_report(args: argparse.Namespace) -> int:
                 )  # fmt: skip
         else:
             notes.append("no magnetometer columns: INS/ZUPT only")
+        source = pathlib.Path(args.file)
+        truth_path = pathlib.Path(args.truth) if args.truth else source.with_suffix(".truth.csv")
+        truth = read_truth(truth_path, required=bool(args.truth))
+        meta = _read_meta(source.with_suffix(".json"))
+        reference = tracks[0][1]
+        if truth is not None:
+            inside = (truth[:, 0] >= reference.t[0]) & (truth[:, 0] <= reference.t[-1])
+            if inside.sum() < 2:
+                raise InputError(
+                    f"{truth_path}: truth times {truth[0, 0]:.3f}..{truth[-1, 0]:.3f} s do not "
+                    f"overlap the recording's {reference.t[0]:.3f}..{reference.t[-1]:.3f} s"
+                )
     except InputError as exc:
         print(f"magstep report nav: {exc}", file=sys.stderr)
         return 2
-
-    source = pathlib.Path(args.file)
-    truth_path = pathlib.Path(args.truth) if args.truth else source.with_suffix(".truth.csv")
-    meta_path = source.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    truth = read_truth(truth_path)
     z_down = "z down" in str(meta.get("axes", ""))
 
     fig, ax = plt.subplots(figsize=(8, 7))
-    reference = tracks[0][1]
     if truth is not None:
         xy = truth[:, 1:3] * (np.array([1.0, -1.0]) if z_down else 1.0)
-        inside = (truth[:, 0] >= reference.t[0]) & (truth[:, 0] <= reference.t[-1])
         est = np.column_stack(
             [np.interp(truth[inside, 0], reference.t, reference.position[:, i]) for i in (0, 1)]
         )
