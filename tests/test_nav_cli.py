@@ -114,24 +114,37 @@ def test_navigate_mt_byte_log():
     assert summary["distance_walked_m"] < 0.01
 
 
-def test_navigate_mcap_recording(tmp_path):
+def write_walk_mcap(out_dir, chunk_bytes: int = 1 << 20, raw_every: int = 0):
+    """A four-step walk as imu blocks of 50 samples on magstep/dev/foot9/imu in an MCAP file, with
+    a payload recorded raw (not msgpack) after every ``raw_every``-th block; returns the file's
+    path and the walk (t, acc, gyr)."""
     from test_ins import walk_like
 
     from common import messages
-    from common.ins.filter import navigate
     from services.recorder.mcapio import RecordingWriter
-    from services.recorder.schemas import schema_for
+    from services.recorder.schemas import RAW_KIND, schema_for
 
     t, acc, gyr = walk_like(n_steps=4)
-    with RecordingWriter(tmp_path / "rec") as writer:
-        for i in range(0, len(t), 50):
+    key = "magstep/dev/foot9/imu"
+    with RecordingWriter(out_dir, chunk_bytes=chunk_bytes) as writer:
+        for k, i in enumerate(range(0, len(t), 50)):
             s = slice(i, i + 50)
             n = len(t[s])
             block = messages.ImuBlock(device="foot9", t_device=t[s], counter=np.arange(i, i + n),
                                       t_host=np.full(n, 1.7e9), acc=acc[s], gyr=gyr[s])  # fmt: skip
-            writer.write("magstep/dev/foot9/imu", schema_for("imu"), messages.encode(block),
+            writer.write(key, schema_for("imu"), messages.encode(block),
                          int(1.7e18) + i, int(1.7e18) + i)  # fmt: skip
+            if raw_every and k % raw_every == 0:
+                writer.write(key, schema_for(RAW_KIND), b"\xc1 not msgpack",
+                             int(1.7e18) + i, int(1.7e18) + i)  # fmt: skip
         path = writer.current_path
+    return path, (t, acc, gyr)
+
+
+def test_navigate_mcap_recording(tmp_path):
+    from common.ins.filter import navigate
+
+    path, (t, acc, gyr) = write_walk_mcap(tmp_path / "rec")
     result = run(str(path), "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
@@ -139,6 +152,48 @@ def test_navigate_mcap_recording(tmp_path):
     assert np.allclose(summary["end_point_m"], expected.position[-1], atol=1e-5)
     assert summary["steps"] == 4
     assert "foot9" in summary["file"]
+    assert "recording_truncated" not in result.stderr and "payloads_skipped" not in result.stderr
+
+
+def test_navigate_mcap_with_raw_payloads_skips_and_counts_them(tmp_path):
+    from common.ins.filter import navigate
+
+    path, (t, acc, gyr) = write_walk_mcap(tmp_path / "rec", raw_every=3)
+    raw = len(range(0, len(range(0, len(t), 50)), 3))
+    result = run(str(path), "--json")
+    assert result.returncode == 0, result.stderr
+    assert f"payloads_skipped path={path} undecodable={raw}" in result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["samples"] == len(t)
+    assert np.allclose(summary["end_point_m"], navigate(t, acc, gyr).position[-1], atol=1e-5)
+
+
+def test_navigate_truncated_mcap_uses_its_complete_chunks_and_says_it_is_cut(tmp_path):
+    from common.ins.filter import navigate
+
+    path, (t, acc, gyr) = write_walk_mcap(tmp_path / "rec", chunk_bytes=4096)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    result = run(str(cut), "--json")
+    assert result.returncode == 0, result.stderr
+    assert f"recording_truncated path={cut}" in result.stderr
+    summary = json.loads(result.stdout)
+    kept = summary["samples"]
+    assert 0 < kept < len(t) and kept % 50 == 0
+    prefix = navigate(t[:kept], acc[:kept], gyr[:kept])
+    assert np.allclose(summary["end_point_m"], prefix.position[-1], atol=1e-5)
+
+
+def test_navigate_mcap_cut_before_any_message_is_refused(tmp_path):
+    path, _ = write_walk_mcap(tmp_path / "rec")
+    cut = tmp_path / "header-only.mcap"
+    cut.write_bytes(path.read_bytes()[:8])
+    result = run(str(cut))
+    assert result.returncode == 2
+    assert f"recording_truncated path={cut} stopped_at=0" in result.stderr
+    assert f"{cut}: no imu messages in the recording" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_navigate_garbage_binary(tmp_path):
@@ -146,4 +201,5 @@ def test_navigate_garbage_binary(tmp_path):
     path.write_bytes(bytes(range(256)) * 40)
     result = run(str(path))
     assert result.returncode != 0
+    assert f"{path}: not a text CSV file" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr

@@ -646,12 +646,14 @@ def read_device_blocks(
     ``kinds`` maps a stream (``imu``, ``mag/raw``, ...) to its message KIND. Returns
     ``{stream: {device: [message, ...]}}`` in file order (devices in the order first seen) and the
     number of payloads on those streams that do not decode (recorded raw): skipped, not fatal.
+    A file cut short gives the messages of its complete chunks; both are logged as warnings.
     """
     from common import messages
 
     found: dict[str, dict[str, list[Any]]] = {stream: {} for stream in kinds}
     skipped = 0
-    for record in RecordingReader(path).messages():
+    reader = RecordingReader(path)
+    for record in reader.messages():
         parts = record.topic.split("/", 3)
         if len(parts) < 4 or parts[1] != "dev" or parts[3] not in kinds:
             continue
@@ -661,6 +663,17 @@ def read_device_blocks(
             skipped += 1
             continue
         found[parts[3]].setdefault(parts[2], []).append(message)
+    result = reader.result
+    if not result.complete:
+        log.warning(
+            "recording_truncated path=%s stopped_at=%d reason=%s messages_read=%d",
+            path,
+            result.stopped_at,
+            result.reason,
+            result.messages,
+        )
+    if skipped:
+        log.warning("payloads_skipped path=%s undecodable=%d", path, skipped)
     return found, skipped
 
 
