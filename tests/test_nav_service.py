@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Iterator
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -32,6 +33,18 @@ def imu_block(t, acc, gyr, start, device="foot1"):
         acc=np.asarray(acc, float),
         gyr=np.asarray(gyr, float),
     )
+
+
+def malformed_payloads() -> list[bytes]:
+    """Not msgpack; msgpack but not a map; imu fields under the type `pose`; an imu block whose
+    acc has two columns."""
+    good = msgpack.unpackb(
+        messages.encode(imu_block([0.0], [[0.0, 0.0, 9.8]], [[0.0, 0.0, 0.0]], 0, "foot2"))
+    )
+    narrow = {**good, "acc": [[0.0, 9.8]]}
+    pose_typed = {**good, "type": "pose"}
+    return [b"\xc1 not msgpack", msgpack.packb([1, 2, 3]), msgpack.packb(pose_typed),
+            msgpack.packb(narrow)]  # fmt: skip
 
 
 class Poses:
@@ -127,6 +140,9 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
             mag_pub = bus.declare_publisher(session, "magstep/dev/foot2/mag/corrected")
             assert wait_until(lambda: imu_pub.matching_status.matching, 90)
             assert wait_until(lambda: mag_pub.matching_status.matching, 90)
+            for payload in malformed_payloads():
+                mag_pub.put(payload)
+                imu_pub.put(payload)
             n = len(data.t)
             for i in range(0, n, 20):
                 s = slice(i, i + 20)
@@ -151,6 +167,10 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
 
             answer = wait_until(status, 30)
             assert answer is not None
+    assert answer.counters["rejected"] == 2 * len(malformed_payloads())
+    log = (tmp_path / "nav.log").read_text()
+    assert "rejected key=magstep/dev/foot2/mag/corrected reason=" in log
+    assert "rejected key=magstep/dev/foot2/imu reason=" in log
     device = answer.details["devices"]["foot2"]
     assert device["mag_used"] >= 5 and device["heading_from_mag"] and device["mag_aided"]
     assert answer.counters["poses"] > 100 and answer.counters["devices"] == 1
