@@ -311,7 +311,12 @@ def test_record_refuses_bad_arguments(tmp_path):
     for args, expected in (
         (["record"], "--out DIR is required"),
         (["record", "--out", str(tmp_path), "--namespace", "bad/ns"], "slash"),
-        (["record", "--out", str(tmp_path), "--keys", "a//b"], "magstep record:"),
+        (
+            ["record", "--out", str(tmp_path), "--keys", "a//b"],
+            "magstep record: --keys 'a//b' is not a key expression: Invalid Key Expr",
+        ),
+        (["record", "--out", str(tmp_path), "--chunk-bytes", "0"], "must be positive, got 0"),
+        (["record", "--out", str(tmp_path), "--rotate-seconds", "-1"], "must be positive, got -1"),
         (["replay", str(tmp_path / "x.mcap"), "--rate", "fast"], "positive number or 'max'"),
         (["record", "recover", str(tmp_path / "missing.mcap")], "no such file"),
         (["replay", str(tmp_path / "missing.mcap")], "no such file"),
@@ -320,6 +325,17 @@ def test_record_refuses_bad_arguments(tmp_path):
         result = subprocess.run(magstep_command(*args), capture_output=True, text=True, timeout=60)
         assert result.returncode == 2, (args, result.stderr)
         assert expected in result.stderr, (args, result.stderr)
+    with mcapio.RecordingWriter(tmp_path / "rec") as writer:
+        writer.write(keys.imu(NS, DEV), schemas.schema_for("imu"), imu_block(0, 1), 1, 1)
+        recording = writer.current_path
+    result = subprocess.run(
+        magstep_command("replay", str(recording), "--keys", "a//b"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "magstep replay: --keys 'a//b' is not a key expression" in result.stderr, result.stderr
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("hello")
     for args in (

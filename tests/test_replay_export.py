@@ -162,6 +162,24 @@ def test_replay_of_a_truncated_file_sends_its_complete_chunks(tmp_path):
     assert not reader.result.complete
 
 
+def test_export_of_a_truncated_file_writes_the_rows_of_its_complete_chunks(tmp_path):
+    writer = mcapio.RecordingWriter(tmp_path / "rec", chunk_bytes=1000)
+    for i in range(100):
+        writer.write(
+            "magstep/dev/d1/imu", schemas.schema_for("imu"), messages.encode(imu(i, 1)), i, i
+        )
+    whole = writer.current_path.read_bytes()
+    writer.close()
+    truncated = tmp_path / "cut.mcap"
+    truncated.write_bytes(whole[: len(whole) // 2])
+    result = export.export_csv(truncated, tmp_path / "csv", progress=False)
+    assert not result.complete
+    (rows,) = result.files.values()
+    assert 0 < rows < 100 and rows == result.messages
+    with open(tmp_path / "csv" / "magstep.dev.d1.imu.csv") as f:
+        assert [int(r["counter"]) for r in csv.DictReader(f)] == list(range(rows))
+
+
 def test_export_writes_one_csv_per_key_with_expanded_columns(tmp_path):
     status = messages.Status(
         service="calibration",

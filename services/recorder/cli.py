@@ -107,6 +107,17 @@ def _refuse(command: str, reason: object) -> int:
     return 2
 
 
+def _key_expr(text: str) -> str:
+    """``text`` as a zenoh key expression; ValueError saying why it is not one."""
+    import zenoh
+
+    try:
+        return str(zenoh.KeyExpr(text))
+    except zenoh.ZError as exc:
+        reason = str(exc).split(" at /")[0]
+        raise ValueError(f"--keys {text!r} is not a key expression: {reason}") from None
+
+
 def _record(args: argparse.Namespace) -> int:
     from services.recorder import service
     from services.runtime import Service
@@ -117,7 +128,7 @@ def _record(args: argparse.Namespace) -> int:
 
     try:
         rec = Service(service.SERVICE_NAME, args)
-        key_expr = str(zenoh.KeyExpr(args.keys or keys.everything(rec.namespace)))
+        key_expr = _key_expr(args.keys or keys.everything(rec.namespace))
     except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
         return _refuse("record", exc)
     return service.run(
@@ -160,7 +171,7 @@ def _replay(args: argparse.Namespace) -> int:
         if namespace is not None:
             keys.validate_name(namespace, "namespace")
         if args.keys is not None:
-            zenoh.KeyExpr(args.keys)
+            _key_expr(args.keys)
         mcapio.RecordingReader(args.file)
         args.namespace = namespace or keys.DEFAULT_NAMESPACE
         config = bus.config_from_args(args)
