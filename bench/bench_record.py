@@ -25,11 +25,15 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import msgpack  # noqa: E402
+
+if TYPE_CHECKING:
+    import zenoh
 
 NAMESPACE = "benchrec"
 KEY = f"{NAMESPACE}/dev/bench/imu"
@@ -107,7 +111,8 @@ def rss_mib(pid: int) -> tuple[float, float]:
     return values.get("VmRSS", 0.0), values.get("VmHWM", 0.0)
 
 
-def recorder_written(session, instance: str) -> int | None:
+def recorder_written(session: zenoh.Session, instance: str) -> int | None:
+    """Messages the recorder INSTANCE says it has written, or None when it does not answer."""
     from common import bus, keys, messages
 
     for reply in session.get(keys.status(NAMESPACE, "recorder", instance), timeout=2.0):

@@ -20,7 +20,13 @@ def rigid_align_2d(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     return R, float(np.arctan2(R[1, 0], R[0, 0])), b
 
 
-def track_errors(t_est, xy_est, t_truth, xy_truth, truth_z_down: bool = False) -> dict:
+def track_errors(
+    t_est: np.ndarray,
+    xy_est: np.ndarray,
+    t_truth: np.ndarray,
+    xy_truth: np.ndarray,
+    truth_z_down: bool = False,
+) -> dict:
     """2-D errors of a track against a truth track, after the best rigid alignment.
 
     The estimate is interpolated at the truth times inside its span, then rotated and shifted onto

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from common.ins import kernel as K
 from common.ins.strapdown import STANDARD_GRAVITY_M_S2, normal_gravity_m_s2
@@ -82,7 +83,7 @@ class NavParams:
     mag_gate: bool = True
     mag_min_samples: int = 5
 
-    def with_(self, **changes) -> NavParams:
+    def with_(self, **changes: object) -> NavParams:
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
 
@@ -234,7 +235,9 @@ class Navigator:
         """Forget everything: the next sample starts a new alignment at a new origin."""
         K.reset(self._prm, self._sf, self._si, self._P)
 
-    def push_rows(self, t, acc, gyr, mag=None) -> np.ndarray:
+    def push_rows(
+        self, t: ArrayLike, acc: ArrayLike, gyr: ArrayLike, mag: ArrayLike | None = None
+    ) -> np.ndarray:
         """Raw form of push: returns the completed output rows (n, N_OUT) as one array."""
         t = np.ascontiguousarray(np.atleast_1d(np.asarray(t, dtype=np.float64)))
         acc = np.ascontiguousarray(np.asarray(acc, dtype=np.float64).reshape(-1, 3))
@@ -255,7 +258,9 @@ class Navigator:
         )  # fmt: skip
         return out[:rows].copy()
 
-    def push(self, t, acc, gyr, mag=None) -> NavTrack:
+    def push(
+        self, t: ArrayLike, acc: ArrayLike, gyr: ArrayLike, mag: ArrayLike | None = None
+    ) -> NavTrack:
         """Feed one sample (t s, acc m/s², gyr rad/s, mag any unit or None) or a block."""
         return NavTrack.from_rows(self.push_rows(t, acc, gyr, mag), self.counters(), self.info())
 
@@ -305,7 +310,13 @@ class Navigator:
         return float(self._sf[K.S_LAST_T])
 
 
-def navigate(t, acc, gyr, mag=None, params: NavParams | None = None) -> NavTrack:
+def navigate(
+    t: ArrayLike,
+    acc: ArrayLike,
+    gyr: ArrayLike,
+    mag: ArrayLike | None = None,
+    params: NavParams | None = None,
+) -> NavTrack:
     """Batch navigation over whole arrays (same result as streaming the samples one by one)."""
     nav = Navigator(params)
     rows = nav.push_rows(t, acc, gyr, mag)

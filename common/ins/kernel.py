@@ -181,7 +181,7 @@ N_OUT = 24
 
 
 @njit(cache=True, error_model="numpy")
-def reset(prm, sf, si, P):
+def reset(prm: np.ndarray, sf: np.ndarray, si: np.ndarray, P: np.ndarray) -> None:
     """Empty state: nothing received, no attitude yet."""
     sf[:] = 0.0
     si[:] = 0
@@ -642,7 +642,19 @@ def _complete(prm, sf, si, P, M, ring, W, last_available, out, row):
 
 
 @njit(cache=True, error_model="numpy")
-def process(prm, sf, si, P, M, ring, t, acc, gyr, mag, out):
+def process(
+    prm: np.ndarray,
+    sf: np.ndarray,
+    si: np.ndarray,
+    P: np.ndarray,
+    M: np.ndarray,
+    ring: np.ndarray,
+    t: np.ndarray,
+    acc: np.ndarray,
+    gyr: np.ndarray,
+    mag: np.ndarray,
+    out: np.ndarray,
+) -> int:
     """Consume samples t (n,), acc (n,3) m/s², gyr (n,3) rad/s, mag (n,3) (NaN rows: none).
 
     Writes one row of `out` per sample completed (each is delayed by the half window) and returns
@@ -722,7 +734,15 @@ def process(prm, sf, si, P, M, ring, t, acc, gyr, mag, out):
 
 
 @njit(cache=True, error_model="numpy")
-def flush(prm, sf, si, P, M, ring, out):
+def flush(
+    prm: np.ndarray,
+    sf: np.ndarray,
+    si: np.ndarray,
+    P: np.ndarray,
+    M: np.ndarray,
+    ring: np.ndarray,
+    out: np.ndarray,
+) -> int:
     """Complete the samples still waiting for their window (end of data); returns rows written."""
     W = ring.shape[0]
     rows = 0

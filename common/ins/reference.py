@@ -97,7 +97,7 @@ class ReferenceNavigator:
         tg = np.sum(gyr**2, axis=1) / self.p.detector_gyro_std**2
         return float(np.mean(ta + tg))
 
-    def step(self, t: float, acc, gyr):
+    def step(self, t: float, acc: np.ndarray, gyr: np.ndarray) -> np.ndarray | None:
         self.buffer.append(np.concatenate([[t], acc, gyr]))
         if self._pushed - 1 < self.processed + self.h:
             return None
@@ -210,7 +210,9 @@ class ReferenceNavigator:
         self.bg = self.bg + dx[12:15]
 
 
-def navigate_reference(t, acc, gyr, params: NavParams | None = None) -> np.ndarray:
+def navigate_reference(
+    t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, params: NavParams | None = None
+) -> np.ndarray:
     """Rows (t, x, y, z, vx, vy, vz, qw, qx, qy, qz, stance) for clean input."""
     rate = 1.0 / float(np.median(np.diff(t[:9])))
     nav = ReferenceNavigator(params, rate)

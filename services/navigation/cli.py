@@ -6,6 +6,10 @@ import argparse
 import json
 import logging
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from common.ins.filter import NavParams
 
 log = logging.getLogger("magstep.navigation")
 
@@ -32,7 +36,8 @@ def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--no-mag-gate", action="store_true", help="use every stance's field")
 
 
-def params_from_args(args: argparse.Namespace, mag: bool):
+def params_from_args(args: argparse.Namespace, mag: bool) -> NavParams:
+    """The filter parameters the flags of add_filter_arguments select, with or without mag."""
     from common.ins.filter import NavParams
 
     params = NavParams(

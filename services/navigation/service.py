@@ -45,7 +45,9 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
 class DeviceNavigation:
     """The filter of one device, its magnetometer pairing and its pose rate limit."""
 
-    def __init__(self, device: str, params: NavParams, max_rate_hz: float, restart_gap_s: float):
+    def __init__(
+        self, device: str, params: NavParams, max_rate_hz: float, restart_gap_s: float
+    ) -> None:
         self.device = device
         self.params = params
         self.navigator = Navigator(params.with_(mag=True))
