@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from common.ins.filter import NavParams
-
-log = logging.getLogger("magstep.navigation")
 
 
 def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,12 +128,9 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     nav.add_argument("--out", metavar="TRACK.csv", help="write the track")
     nav.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_filter_arguments(nav)
-    try:
-        from services.navigation.service import add_service_arguments
+    from services.navigation.service import add_service_arguments
 
-        add_service_arguments(nav)
-    except ImportError as exc:  # the bus foundation is not importable
-        log.debug("event=no_service_arguments reason=%s", exc)
+    add_service_arguments(nav)
     nav.set_defaults(func=_navigate)
 
     rep = reports.add_parser("nav", help="trajectory PNG: ZUPT only, raw and calibrated mag, truth")

@@ -5,8 +5,8 @@ corrected magnetometer sample of the same packet counter when mag/corrected is f
 device (an IMU sample waits at most MAG_WAIT_S of device time for its partner); without it the
 filter runs on ZUPT alone and every pose says so (`mag_aided` false). Poses go out on
 `{ns}/dev/{dev}/pose` at most MAX_POSE_RATE_HZ, plus one at each stance onset and at each heading
-update. A jump of the device
-clock by more than RESTART_GAP_S (or backwards) restarts that device's filter.
+update. A jump of the device clock by more than RESTART_GAP_S (or backwards) restarts that device's
+filter.
 """
 
 from __future__ import annotations
@@ -63,9 +63,11 @@ class DeviceNavigation:
 
     @property
     def mag_aided(self) -> bool:
+        """Whether mag/corrected came for this device within the last MAG_ACTIVE_S (host clock)."""
         return time.monotonic() - self.last_mag_host < MAG_ACTIVE_S
 
     def add_mag(self, block: messages.MagBlock) -> None:
+        """Keep the corrected field of each sample by packet counter (the newest MAG_MEMORY)."""
         with self.lock:
             self.last_mag_host = time.monotonic()
             for counter, field in zip(block.counter, block.magnetic_field, strict=True):
@@ -132,6 +134,7 @@ class DeviceNavigation:
         return chosen
 
     def pose_block(self, rows: list[np.ndarray]) -> messages.PoseBlock:
+        """The kernel's output rows as one pose message of this device."""
         table = np.vstack(rows)
         n = len(table)
         return messages.PoseBlock(
@@ -152,6 +155,7 @@ class DeviceNavigation:
         )
 
     def details(self) -> dict:
+        """Status of this device's filter: mag aiding, restarts, alignment, counters, info."""
         with self.lock:
             return {
                 "mag_aided": self.mag_aided,
@@ -192,6 +196,7 @@ class NavigationService:
             return self.devices[dev], self.publishers[dev]
 
     def on_imu(self, key: str, block: messages.ImuBlock) -> None:
+        """Run the block through its device's filter and publish the poses that are due."""
         device, publisher = self._device(key)
         restarts = device.restarts
         rows = device.add_imu(block)
@@ -204,16 +209,19 @@ class NavigationService:
             self.service.count("poses", len(rows))
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
+        """Hand the corrected samples to their device's filter."""
         device, _ = self._device(key)
         device.add_mag(block)
         self.service.count("mag_samples", len(block))
 
     def details(self) -> dict:
+        """The runtime status details: each device's filter status."""
         with self._lock:
             devices = dict(self.devices)
         return {"devices": {name: d.details() for name, d in devices.items()}}
 
     def run(self) -> int:
+        """Compile the kernel, subscribe, and serve until SIGINT or SIGTERM; the exit status."""
         ns = self.service.namespace
         warm = Navigator(self.params)
         warm.push_rows(0.0, [0.0, 0.0, 9.8], [0.0, 0.0, 0.0])
