@@ -308,8 +308,12 @@ def test_sigkill_then_recover_keeps_everything_in_closed_chunks(tmp_path, router
 
 
 def test_record_refuses_bad_arguments(tmp_path):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a folder")
     for args, expected in (
         (["record"], "--out DIR is required"),
+        (["record", "--out", str(a_file)], f"--out {a_file}: cannot make the folder"),
+        (["record", "--out", str(a_file / "sub")], f"--out {a_file / 'sub'}: cannot make the"),
         (["record", "--out", str(tmp_path), "--namespace", "bad/ns"], "slash"),
         (
             ["record", "--out", str(tmp_path), "--keys", "a//b"],

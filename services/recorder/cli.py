@@ -124,6 +124,10 @@ def _record(args: argparse.Namespace) -> int:
 
     if args.out is None:
         return _refuse("record", "--out DIR is required")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _refuse("record", f"--out {args.out}: cannot make the folder ({exc.strerror})")
     import zenoh
 
     try:
