@@ -173,6 +173,18 @@ def test_fixed_and_auto_threshold_differ_only_by_choice():
     assert auto.info["stance_threshold"] >= NavParams().threshold
 
 
+def test_auto_threshold_rises_over_a_noisy_stance_that_the_fixed_one_misses():
+    t, acc, gyr = walk_like()
+    noisy = gyr + 0.2 * np.random.default_rng(0).standard_normal(gyr.shape)
+    floor = NavParams().threshold
+    fixed = navigate(t, acc, noisy, params=NavParams(auto_threshold=False))
+    auto = navigate(t, acc, noisy, params=NavParams(auto_threshold=True))
+    clean = navigate(t, acc, gyr)
+    assert auto.info["stance_threshold"] > 2.0 * floor
+    assert fixed.stance.mean() < 0.4 * clean.stance.mean()
+    assert auto.stance.mean() > 0.9 * clean.stance.mean()
+
+
 def test_zero_angular_rate_update_estimates_gyro_bias():
     bias = (0.01, -0.02, 0.005)
     t, acc, gyr, _ = static(n=4000, gyro_bias=bias)
