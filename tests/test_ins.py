@@ -219,3 +219,27 @@ def test_bad_parameters_rejected():
         NavParams(window=4).to_array()
     with pytest.raises(ValueError, match="same number"):
         Navigator().push(np.arange(3.0), np.zeros((2, 3)), np.zeros((3, 3)))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"zupt_std_m_s": 0.0}, "zupt_std_m_s must be a positive number, not 0.0"),
+        ({"threshold": -1.0}, "threshold must be a positive number, not -1.0"),
+        ({"acc_noise": math.nan}, "acc_noise must be a positive number, not nan"),
+        ({"auto_max": math.inf}, "auto_max must be a positive number, not inf"),
+        ({"gyro_bias_rw": -1e-5}, "gyro_bias_rw must be zero or a positive number"),
+        ({"inclination_deg": math.nan}, "inclination_deg must be a finite number, not nan"),
+        ({"gravity_m_s2": 0.0}, "gravity_m_s2 must be None or a positive number, not 0.0"),
+        ({"field_ut": -50.0}, "field_ut must be None (or 0: learnt at the alignment)"),
+    ],
+)
+def test_out_of_range_parameters_are_refused_naming_the_field(change, message):
+    with pytest.raises(ValueError) as refused:
+        NavParams(**change).to_array()
+    assert message in str(refused.value)
+
+
+def test_the_defaults_and_zero_where_zero_is_allowed_are_accepted():
+    NavParams().to_array()
+    NavParams(acc_bias_rw=0.0, gyro_bias_rw=0.0, min_swing_s=0.0, field_ut=0.0).to_array()

@@ -203,3 +203,20 @@ def test_navigate_garbage_binary(tmp_path):
     assert result.returncode != 0
     assert f"{path}: not a text CSV file" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--threshold", "-1"], "threshold must be a positive number, not -1.0"),
+        (["--inclination-deg", "nan"], "inclination_deg must be a finite number, not nan"),
+        (["--field-ut", "-3"], "field_ut must be None (or 0: learnt at the alignment)"),
+    ],
+)
+def test_out_of_range_filter_flags_are_refused_naming_them(tmp_path, flags, message):
+    path = write_static_csv(tmp_path / "s.csv")
+    for argv in ([str(path), *flags], ["serve", *flags]):
+        result = run(*argv)
+        assert result.returncode == 2, (argv, result.stderr)
+        assert message in result.stderr, (argv, result.stderr)
+        assert "Traceback" not in result.stderr

@@ -119,3 +119,10 @@ def test_report_refuses_a_bad_recording_description_naming_it(tmp_path, text):
     assert result.returncode == 2, result.stdout
     assert "walk.json" in result.stderr and "JSON description" in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_report_refuses_an_out_of_range_filter_flag(tmp_path):
+    result = report(static_walk_csv(tmp_path), "--threshold", "0", "--out", str(tmp_path / "w.png"))
+    assert result.returncode == 2, result.stdout
+    assert "threshold must be a positive number, not 0.0" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr

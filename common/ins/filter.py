@@ -19,6 +19,21 @@ from common.ins import kernel as K
 from common.ins.strapdown import STANDARD_GRAVITY_M_S2, normal_gravity_m_s2
 
 DETECTORS = {"shoe": 0, "angular_rate": 1, "moving_variance": 2}
+POSITIVE_PARAMS = (
+    "acc_noise", "gyro_noise", "init_pos_std_m", "init_vel_std_m_s", "init_tilt_std_rad",
+    "init_yaw_std_rad", "init_acc_bias_std", "init_gyro_bias_std", "zupt_std_m_s",
+    "zaru_std_rad_s", "window_s", "threshold", "detector_acc_std", "detector_gyro_std",
+    "auto_factor", "auto_memory_s", "auto_max", "max_dt_s", "gap_factor", "mag_heading_std_rad",
+    "mag_norm_tolerance", "mag_inclination_tolerance_deg", "mag_gate_chi2",
+)  # fmt: skip
+NON_NEGATIVE_PARAMS = ("acc_bias_rw", "gyro_bias_rw", "align_max_s", "min_swing_s")
+FINITE_PARAMS = ("latitude_deg", "height_m", "inclination_deg", "declination_deg")
+PARAM_RULES = (
+    (POSITIVE_PARAMS, lambda value: value > 0, "a positive number"),
+    (NON_NEGATIVE_PARAMS, lambda value: value >= 0, "zero or a positive number"),
+    (FINITE_PARAMS, lambda value: True, "a finite number"),
+)
+"""NavParams fields checked by to_array: which, the test beside finiteness, what they must be."""
 G_M_S2 = STANDARD_GRAVITY_M_S2
 MAX_WINDOW = 65
 
@@ -95,6 +110,18 @@ class NavParams:
             raise ValueError(f"window must be 0 (use window_s) or odd, not {self.window}")
         if self.window > MAX_WINDOW:
             raise ValueError(f"window must be at most {MAX_WINDOW} samples")
+        for names, admits, what in PARAM_RULES:
+            for name in names:
+                value = getattr(self, name)
+                if not (math.isfinite(value) and admits(value)):
+                    raise ValueError(f"{name} must be {what}, not {value}")
+        g = self.gravity_m_s2
+        if g is not None and not (math.isfinite(g) and g > 0):
+            raise ValueError(f"gravity_m_s2 must be None or a positive number, not {g}")
+        f = self.field_ut
+        if f is not None and not (math.isfinite(f) and f >= 0):
+            raise ValueError(f"field_ut must be None (or 0: learnt at the alignment) or a positive "
+                             f"number, not {f}")  # fmt: skip
         g = self.gravity_m_s2
         if g is None:
             g = normal_gravity_m_s2(self.latitude_deg, self.height_m)

@@ -34,7 +34,8 @@ def add_filter_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def params_from_args(args: argparse.Namespace, mag: bool) -> NavParams:
-    """The filter parameters the flags of add_filter_arguments select, with or without mag."""
+    """The filter parameters the flags of add_filter_arguments select, with or without mag;
+    ValueError naming a flag's value that the filter cannot take."""
     from common.ins.filter import NavParams
 
     params = NavParams(
@@ -49,6 +50,7 @@ def params_from_args(args: argparse.Namespace, mag: bool) -> NavParams:
         params = params.with_(threshold=args.threshold)
     if args.fixed_threshold:
         params = params.with_(auto_threshold=False)
+    params.to_array()
     return params
 
 
@@ -64,7 +66,11 @@ def _navigate_file(args: argparse.Namespace) -> int:
     if args.mag and recording.mag is None:
         print(f"magstep navigate: {args.file}: --mag needs columns mx,my,mz", file=sys.stderr)
         return 2
-    params = params_from_args(args, mag=args.mag)
+    try:
+        params = params_from_args(args, mag=args.mag)
+    except ValueError as exc:
+        print(f"magstep navigate: {exc}", file=sys.stderr)
+        return 2
     track = navigate(
         recording.t, recording.acc, recording.gyr, recording.mag if args.mag else None, params
     )

@@ -104,7 +104,7 @@ def write_report(args: argparse.Namespace) -> int:
                     f"{truth_path}: truth times {truth[0, 0]:.3f}..{truth[-1, 0]:.3f} s do not "
                     f"overlap the recording's {reference.t[0]:.3f}..{reference.t[-1]:.3f} s"
                 )
-    except InputError as exc:
+    except (InputError, ValueError) as exc:
         print(f"magstep report nav: {exc}", file=sys.stderr)
         return 2
     z_down = "z down" in str(meta.get("axes", ""))

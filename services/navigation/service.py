@@ -12,6 +12,7 @@ filter.
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -238,4 +239,9 @@ def run_service(args: argparse.Namespace) -> int:
     """Entry point of `magstep navigate serve`."""
     from services.navigation.cli import params_from_args
 
-    return NavigationService(args, params_from_args(args, mag=True)).run()
+    try:
+        params = params_from_args(args, mag=True)
+    except ValueError as exc:
+        print(f"magstep navigate serve: {exc}", file=sys.stderr)
+        return 2
+    return NavigationService(args, params).run()
