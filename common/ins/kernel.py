@@ -31,6 +31,8 @@ from common.ins.strapdown import (
     yaw_of_quat,
 )
 
+Array = np.ndarray
+
 # Parameter vector layout (float64), built by common.ins.filter.NavParams.to_array.
 P_GRAVITY = 0
 P_ACC_NOISE = 1  # m/s²/√Hz, velocity random walk of the filter
@@ -181,7 +183,7 @@ N_OUT = 24
 
 
 @njit(cache=True, error_model="numpy")
-def reset(prm: np.ndarray, sf: np.ndarray, si: np.ndarray, P: np.ndarray) -> None:
+def reset(prm: Array, sf: Array, si: Array, P: Array) -> None:
     """Empty state: nothing received, no attitude yet."""
     sf[:] = 0.0
     si[:] = 0
@@ -643,18 +645,9 @@ def _complete(prm, sf, si, P, M, ring, W, last_available, out, row):
 
 @njit(cache=True, error_model="numpy")
 def process(
-    prm: np.ndarray,
-    sf: np.ndarray,
-    si: np.ndarray,
-    P: np.ndarray,
-    M: np.ndarray,
-    ring: np.ndarray,
-    t: np.ndarray,
-    acc: np.ndarray,
-    gyr: np.ndarray,
-    mag: np.ndarray,
-    out: np.ndarray,
-) -> int:
+    prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array,
+    t: Array, acc: Array, gyr: Array, mag: Array, out: Array,
+) -> int:  # fmt: skip
     """Consume samples t (n,), acc (n,3) m/s², gyr (n,3) rad/s, mag (n,3) (NaN rows: none).
 
     Writes one row of `out` per sample completed (each is delayed by the half window) and returns
@@ -734,15 +727,7 @@ def process(
 
 
 @njit(cache=True, error_model="numpy")
-def flush(
-    prm: np.ndarray,
-    sf: np.ndarray,
-    si: np.ndarray,
-    P: np.ndarray,
-    M: np.ndarray,
-    ring: np.ndarray,
-    out: np.ndarray,
-) -> int:
+def flush(prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array, out: Array) -> int:
     """Complete the samples still waiting for their window (end of data); returns rows written."""
     W = ring.shape[0]
     rows = 0
