@@ -114,6 +114,20 @@ def test_navigate_mt_byte_log():
     assert summary["distance_walked_m"] < 0.01
 
 
+def test_navigate_damaged_mt_byte_log_skips_and_counts_the_damage(tmp_path):
+    intact = shared_data_path("xsens/mtig710-float32-imu/output.bin").read_bytes()
+    garbage = b"\x00\x01\x02" * 10
+    damaged = tmp_path / "damaged.bin"
+    damaged.write_bytes(garbage + intact)
+    result = run(str(damaged), "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["samples"] == 96
+    assert f"mt_log_damage path={damaged} " in result.stderr, result.stderr
+    assert f" skipped_bytes={len(garbage)} undecodable_packets=0" in result.stderr, result.stderr
+    clean = run(str(shared_data_path("xsens/mtig710-float32-imu/output.bin")))
+    assert "mt_log_damage" not in clean.stderr, clean.stderr
+
+
 def write_walk_mcap(out_dir, chunk_bytes: int = 1 << 20, raw_every: int = 0):
     """A four-step walk as imu blocks of 50 samples on magstep/dev/foot9/imu in an MCAP file, with
     a payload recorded raw (not msgpack) after every ``raw_every``-th block; returns the file's

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import pathlib
 from dataclasses import dataclass
@@ -19,6 +20,8 @@ TRACK_COLUMNS = (
 ACC_UNITS = {"m/s2": 1.0, "g": 9.80665}
 GYRO_UNITS = {"rad/s": 1.0, "deg/s": math.pi / 180.0}
 MIN_SAMPLES = 20
+
+log = logging.getLogger("magstep.navigation")
 
 
 class InputError(Exception):
@@ -131,7 +134,9 @@ def _finish(t, acc, gyr, mag, source: str, what: str) -> ImuRecording:
 
 def read_mt_log(path: str | pathlib.Path) -> ImuRecording:
     """Samples of an MT byte log: Acceleration (m/s²), RateOfTurn (rad/s) and MagneticField
-    (device units, uncalibrated) of each MTData2 packet, on the unwrapped SampleTimeFine clock."""
+    (device units, uncalibrated) of each MTData2 packet, on the unwrapped SampleTimeFine clock.
+    Damage (bad frames, bytes between frames, packets that do not decode) is skipped and logged
+    as a warning with its counts."""
     import time
 
     from common.mt.frame import FrameParser
@@ -145,9 +150,10 @@ def read_mt_log(path: str | pathlib.Path) -> ImuRecording:
     t, acc, gyr, mag = [], [], [], []
     mtdata2 = mid("MTData2")
     nan3 = (np.nan, np.nan, np.nan)
-    with open(path, "rb") as log:
+    undecodable = 0
+    with open(path, "rb") as stream:
         while True:
-            chunk = log.read(1 << 16)
+            chunk = stream.read(1 << 16)
             frames = parser.feed(chunk) if chunk else parser.finish()
             for frame in frames:
                 if frame.mid != mtdata2:
@@ -155,6 +161,7 @@ def read_mt_log(path: str | pathlib.Path) -> ImuRecording:
                 try:
                     sample = assembler.add(decoder.decode(frame.payload), time.time())
                 except ValueError:
+                    undecodable += 1
                     continue
                 if sample is None or sample.acc is None or sample.gyr is None:
                     continue
@@ -164,6 +171,14 @@ def read_mt_log(path: str | pathlib.Path) -> ImuRecording:
                 mag.append(sample.mag if sample.mag is not None else nan3)
             if not chunk:
                 break
+    if parser.bad_frames or parser.skipped_bytes or undecodable:
+        log.warning(
+            "mt_log_damage path=%s bad_frames=%d skipped_bytes=%d undecodable_packets=%d",
+            path,
+            parser.bad_frames,
+            parser.skipped_bytes,
+            undecodable,
+        )
     return _finish(t, acc, gyr, np.reshape(mag, (-1, 3)), str(path), "inertial MTData2 packets")
 
 
