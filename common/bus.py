@@ -1,4 +1,4 @@
-"""Zenoh configuration and session helpers: publishers, channel-drained subscribers, liveliness.
+"""Zenoh configuration and sessions: publishers, channel-drained subscribers, liveliness.
 
 The default configuration keeps everything on this machine: a peer listening on a loopback port
 chosen by the system, connecting to the loopback rendezvous ``tcp/127.0.0.1:7447`` (a ``magstep

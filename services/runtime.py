@@ -204,7 +204,7 @@ class Service:
             self.wait()
         return 0
 
-    # bus helpers --------------------------------------------------------------------------
+    # bus --------------------------------------------------------------------------------
     def _require_session(self) -> zenoh.Session:
         if self.session is None:
             raise RuntimeError("service not started")

@@ -1,4 +1,4 @@
-"""Shared test helpers: the real recordings, free ports, zenoh endpoints and service processes."""
+"""What the tests share: the real recordings, free ports, zenoh endpoints and service processes."""
 
 from __future__ import annotations
 

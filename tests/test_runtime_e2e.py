@@ -9,7 +9,14 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, magstep_command, start_magstep, status_entries, wait_until
+from conftest import (
+    free_port,
+    magstep_command,
+    start_magstep,
+    status_entries,
+    stop_process,
+    wait_until,
+)
 
 from common import bus, messages
 
@@ -131,9 +138,12 @@ def test_sigterm_stops_a_service_cleanly(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = tmp_path / "router.log"
     router = start_magstep("router", "--listen", endpoint, log_path=log)
-    assert wait_until(lambda: "router" in by_service(status_entries(endpoint)), 30)
-    os.killpg(router.pid, signal.SIGTERM)
-    assert router.wait(10) == 0
+    try:
+        assert wait_until(lambda: "router" in by_service(status_entries(endpoint)), 30)
+        os.killpg(router.pid, signal.SIGTERM)
+        assert router.wait(10) == 0
+    finally:
+        stop_process(router)
     text = log.read_text()
     assert "signal=SIGTERM stopping" in text
     assert "service=router" in text and "stopped counters=" in text
