@@ -23,6 +23,22 @@ from common import bus, messages
 pytestmark = pytest.mark.e2e
 
 
+def start_tap(endpoint, key, tmp_path):
+    """`magstep tap KEY` as a process, its JSON lines going to tmp_path/tap.out."""
+    out = open(tmp_path / "tap.out", "wb")  # noqa: SIM115
+    tap = subprocess.Popen(
+        magstep_command("tap", "--connect", endpoint, key),
+        stdout=out,
+        stderr=open(tmp_path / "tap.log", "wb"),  # noqa: SIM115
+        start_new_session=True,
+    )
+    return tap, out
+
+
+def tap_lines(tmp_path):
+    return [json.loads(x) for x in (tmp_path / "tap.out").read_text().splitlines()]
+
+
 def by_service(entries):
     return {e["service"]: e for e in entries}
 
@@ -41,13 +57,7 @@ def imu(n, start):
 def test_services_meet_show_in_status_survive_bad_payloads_and_vanish_when_killed(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
-    tap_out = open(tmp_path / "tap.out", "wb")  # noqa: SIM115
-    tap = subprocess.Popen(
-        magstep_command("tap", "--connect", endpoint, "magstep/dev/**"),
-        stdout=tap_out,
-        stderr=open(tmp_path / "tap.log", "wb"),
-        start_new_session=True,
-    )
+    tap, tap_out = start_tap(endpoint, "magstep/dev/**", tmp_path)
     try:
         both = wait_until(
             lambda: {"router", "tap"} <= set(by_service(status_entries(endpoint))), 30
@@ -71,8 +81,7 @@ def test_services_meet_show_in_status_survive_bad_payloads_and_vanish_when_kille
             assert seen["printed"] == 2
             assert tap.poll() is None, "tap died on a malformed payload"
 
-        lines = [json.loads(x) for x in (tmp_path / "tap.out").read_text().splitlines()]
-        assert [x["counter"] for x in lines] == [[0, 1, 2, 3, 4], [5, 6, 7]]
+        assert [x["counter"] for x in tap_lines(tmp_path)] == [[0, 1, 2, 3, 4], [5, 6, 7]]
         assert "rejected key=magstep/dev/dev1/imu" in (tmp_path / "tap.log").read_text()
 
         t0 = time.monotonic()
@@ -84,22 +93,14 @@ def test_services_meet_show_in_status_survive_bad_payloads_and_vanish_when_kille
         print(f"killed service left status after {time.monotonic() - t0:.2f} s")
     finally:
         for proc in (tap, router):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(10)
+            stop_process(proc)
         tap_out.close()
 
 
 def test_acquisition_feeds_another_service_and_a_killed_one_leaves_status(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
-    tap_out = open(tmp_path / "tap.out", "wb")  # noqa: SIM115
-    tap = subprocess.Popen(
-        magstep_command("tap", "--connect", endpoint, "magstep/dev/emu/imu"),
-        stdout=tap_out,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    tap, tap_out = start_tap(endpoint, "magstep/dev/emu/imu", tmp_path)
     acquisition = start_magstep(
         "acquire", "--device", "emulate", "--name", "emu", "--connect", endpoint,
         log_path=tmp_path / "acquire.log",
@@ -122,15 +123,12 @@ def test_acquisition_feeds_another_service_and_a_killed_one_leaves_status(tmp_pa
         assert gone, "a SIGKILLed acquisition still shows in magstep status"
         assert {"router", "tap"} <= set(by_service(status_entries(endpoint)))
         tap_out.flush()
-        lines = [json.loads(x) for x in (tmp_path / "tap.out").read_text().splitlines()]
-        counters = [c for x in lines for c in x["counter"]]
+        counters = [c for x in tap_lines(tmp_path) for c in x["counter"]]
         assert len(counters) >= 100
         assert counters == sorted(counters) and len(set(counters)) == len(counters)
     finally:
         for proc in (acquisition, tap, router):
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(10)
+            stop_process(proc)
         tap_out.close()
 
 
