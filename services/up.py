@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from common import bus
 from services.runtime import Service
@@ -46,7 +46,6 @@ class Child:
     restarts: int = 0
     next_start: float = 0.0
     log_path: str | None = None
-    exits: list[int] = field(default_factory=list)
 
 
 def child_commands(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]:
@@ -139,7 +138,6 @@ def run_up(args: argparse.Namespace) -> int:
                 code = child.process.poll()
                 if code is None:
                     continue
-                child.exits.append(code)
                 delay = RESTART_BACKOFF_S[min(child.restarts, len(RESTART_BACKOFF_S) - 1)]
                 child.restarts += 1
                 service.count("restarts")
