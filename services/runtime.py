@@ -48,6 +48,22 @@ def default_instance() -> str:
     return f"{host or 'host'}-{os.getpid()}"
 
 
+def positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    """An argparse type: ``kind`` of the text, refused unless greater than zero (and finite)."""
+
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text}") from None
+        if not value > 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        return value
+
+    parse.__name__ = f"positive {kind.__name__}"
+    return parse
+
+
 def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     """Bus flags plus ``--instance``."""
     bus.add_bus_arguments(parser)

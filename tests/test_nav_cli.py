@@ -7,7 +7,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import PROJECT_ROOT, magstep_command, shared_data_path
+from conftest import PROJECT_ROOT, magstep_command, run_magstep, shared_data_path
 
 from services.navigation.files import TRACK_COLUMNS
 
@@ -234,3 +234,17 @@ def test_out_of_range_filter_flags_are_refused_naming_them(tmp_path, flags, mess
         assert result.returncode == 2, (argv, result.stderr)
         assert message in result.stderr, (argv, result.stderr)
         assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "reason"),
+    [
+        ("--max-rate-hz", "-1", "must be positive, got -1"),
+        ("--restart-gap-s", "0", "must be positive, got 0"),
+        ("--restart-gap-s", "soon", "not a number: soon"),
+    ],
+)
+def test_serve_refuses_bounds_that_are_not_positive(flag, value, reason):
+    out = run_magstep("navigate", "serve", flag, value)
+    assert out.returncode == 2
+    assert f"argument {flag}: {reason}" in out.stderr

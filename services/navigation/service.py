@@ -22,7 +22,7 @@ import numpy as np
 from common import keys, messages
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
-from services.runtime import Service
+from services.runtime import Service, positive
 from services.runtime import add_service_arguments as add_runtime_arguments
 
 MAX_POSE_RATE_HZ = 100.0
@@ -36,10 +36,13 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     """Bus and instance flags of the live navigator."""
     add_runtime_arguments(parser)
     parser.add_argument(
-        "--max-rate-hz", type=float, default=MAX_POSE_RATE_HZ, help="pose rate limit"
+        "--max-rate-hz", type=positive(float), default=MAX_POSE_RATE_HZ, help="pose rate limit"
     )
     parser.add_argument(
-        "--restart-gap-s", type=float, default=RESTART_GAP_S, help="restart after this gap"
+        "--restart-gap-s",
+        type=positive(float),
+        default=RESTART_GAP_S,
+        help="restart after this gap",
     )
 
 

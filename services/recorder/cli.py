@@ -10,21 +10,9 @@ from pathlib import Path
 from common import bus, keys
 from services.recorder import mcapio
 from services.recorder.service import DEFAULT_QUEUE
+from services.runtime import positive
 
 log = logging.getLogger("magstep.recorder")
-
-
-def _positive(kind: type[int] | type[float]):
-    """An argparse type: ``kind`` of the text, refused unless greater than zero."""
-
-    def parse(text: str) -> int | float:
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return value
-
-    parse.__name__ = f"positive {kind.__name__}"
-    return parse
 
 
 _RECORD_BOUNDS = (
@@ -64,7 +52,7 @@ def register(commands: argparse._SubParsersAction, reports: argparse._SubParsers
     record.add_argument("--out", type=Path, help="folder for the MCAP files")
     record.add_argument("--keys", default=None, help="key expression (default {ns}/**)")
     for flag, kind, default, text in _RECORD_BOUNDS:
-        record.add_argument(flag, type=_positive(kind), default=default, help=text)
+        record.add_argument(flag, type=positive(kind), default=default, help=text)
     record.add_argument("--fsync", action="store_true", help="fsync every closed chunk")
     add_service_arguments(record)
     record.set_defaults(func=_record)
