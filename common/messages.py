@@ -511,10 +511,11 @@ def _one_sample_plan(kind: str) -> tuple[tuple[Any, ...], ...]:
     return tuple(plan)
 
 
-def _one_sample_values(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
-    """The fields of a one-sample block as decode returns them, when each is well formed;
-    None otherwise (the general path then says what is wrong). A live device sends one sample
-    per message, so this is the path of nearly every payload."""
+def _one_sample_fields(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
+    """The fields of a one-sample block map when each is well formed, a column as its one
+    sample's value (a number, or a list of the column's width); None otherwise (the general
+    path then says what is wrong). A live device sends one sample per message, so this is the
+    path of nearly every payload."""
     values: dict[str, Any] = {}
     for spec, name, required, width, accepted, finite in _ONE_SAMPLE_PLANS[kind]:
         value = obj.get(name)
@@ -534,8 +535,58 @@ def _one_sample_values(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
             return None
         if finite and not math.isfinite(sum(row)):
             return None
-        values[name] = np.array(value, dtype=_DTYPES[spec.kind])
+        values[name] = value[0]
     return values
+
+
+def _one_sample_values(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
+    """The fields of a one-sample block as decode returns them (columns as arrays of one row),
+    or None as _one_sample_fields."""
+    fields = _one_sample_fields(kind, obj)
+    if fields is None:
+        return None
+    for spec, name, _, width, _, _ in _ONE_SAMPLE_PLANS[kind]:
+        if width is not None and name in fields:
+            fields[name] = np.array([fields[name]], dtype=_DTYPES[spec.kind])
+    return fields
+
+
+def decode_sample(payload: bytes, kind: str) -> dict[str, Any] | None:
+    """The fields of a well-formed one-sample ``kind`` block, checked as decode checks them, a
+    column as its sample's value (a number, or a list of the column's width); None for any
+    other payload (``decode`` then takes it, or says what is wrong with it). Cheaper than
+    ``decode`` where samples are joined again into blocks (``block_of_samples``)."""
+    try:
+        obj = _unpack(payload)
+    except PayloadError:
+        return None
+    n = obj.get("n")
+    if obj["type"] != kind or type(n) is not int or n != 1:
+        return None
+    try:
+        return _one_sample_fields(kind, obj)
+    except PayloadError:
+        return None
+
+
+def block_of_samples(kind: str, samples: list[dict[str, Any]]) -> Message:
+    """One ``kind`` block of samples as ``decode_sample`` gives them, in order; what is not a
+    column is taken from the first. ValueError when an optional column is in some of them only."""
+    first = samples[0]
+    values: dict[str, Any] = {}
+    for spec, name, _, width, _, _ in _ONE_SAMPLE_PLANS[kind]:
+        if width is None:
+            if name in first:
+                values[name] = first[name]
+            continue
+        try:
+            column = [sample[name] for sample in samples]
+        except KeyError:
+            if any(name in sample for sample in samples):
+                raise ValueError(f"column {name!r} is in some of the samples only") from None
+            continue
+        values[name] = np.array(column, dtype=_DTYPES[spec.kind])
+    return TYPES[kind](**values)
 
 
 _ONE_SAMPLE_PLANS = {kind: _one_sample_plan(kind) for kind in BLOCK_KINDS}

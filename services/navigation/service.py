@@ -21,7 +21,6 @@ that device's filter.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import threading
 import time
 from collections import deque
@@ -34,7 +33,7 @@ from common import keys, messages, placement
 from common.bus import BusSettings, PolledSubscriber
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
-from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
+from common.limits import DEFAULT_LIMITS, Limits, check_message, check_sample, check_size
 from services.devices import DeviceTable
 from services.membership import LiveInstances
 from services.navigation.kernel_cache import warm_up
@@ -240,32 +239,52 @@ _SNAPSHOT_FIELDS = tuple(
 )
 
 
+ImuItem = messages.ImuBlock | dict[str, Any]
+"""What waits to be navigated: a decoded block, or one sample as messages.decode_sample gives it."""
+
+
+def _device_times(item: ImuItem) -> tuple[float, float]:
+    """Device time (s) of the first and last sample of a waiting item."""
+    if isinstance(item, dict):
+        return item["t_device"], item["t_device"]
+    return float(item.t_device[0]), float(item.t_device[-1])
+
+
+def _as_block(item: ImuItem) -> messages.ImuBlock:
+    return messages.block_of_samples("imu", [item]) if isinstance(item, dict) else item
+
+
 def _merged(
-    blocks: list[messages.ImuBlock], restart_gap_s: float, span_s: float
+    items: list[ImuItem], restart_gap_s: float, span_s: float
 ) -> list[tuple[messages.ImuBlock, int]]:
-    """Consecutive imu blocks of one device joined into blocks spanning less than ``span_s`` of
-    device time (the pose interval: a pose is due once per joined block, as often as when the
-    samples come one by one), each with the number of payloads in it. Blocks on either side of
-    a device-clock jump (a restart) are not joined, nor blocks whose optional columns differ (a
-    device that changed its output configuration)."""
-    groups: list[list[messages.ImuBlock]] = [[blocks[0]]]
-    for before, after in itertools.pairwise(blocks):
-        step = after.t_device[0] - before.t_device[-1]
+    """Consecutive imu blocks and samples of one device joined into blocks spanning less than
+    ``span_s`` of device time (the pose interval: a pose is due once per joined block, as often
+    as when the samples come one by one), each with the number of payloads in it. Items on
+    either side of a device-clock jump (a restart) are not joined, nor items whose optional
+    columns differ (a device that changed its output configuration)."""
+    times = [_device_times(item) for item in items]
+    groups: list[list[int]] = [[0]]
+    for i in range(1, len(items)):
         group = groups[-1]
-        span = after.t_device[-1] - group[0].t_device[0]
+        step = times[i][0] - times[i - 1][1]
+        span = times[i][1] - times[group[0]][0]
         if -1.0 <= step <= restart_gap_s and span < span_s - 1e-9:
-            group.append(after)
+            group.append(i)
         else:
-            groups.append([after])
+            groups.append([i])
     out: list[tuple[messages.ImuBlock, int]] = []
     for group in groups:
-        if len(group) == 1:
-            out.append((group[0], 1))
+        members = [items[i] for i in group]
+        if len(members) == 1:
+            out.append((_as_block(members[0]), 1))
             continue
         try:
-            out.append((messages.concatenate(group), len(group)))
+            if all(isinstance(member, dict) for member in members):
+                out.append((messages.block_of_samples("imu", members), len(members)))
+            else:
+                out.append((messages.concatenate([_as_block(m) for m in members]), len(members)))
         except (TypeError, ValueError):
-            out.extend((block, 1) for block in group)
+            out.extend((_as_block(member), 1) for member in members)
     return out
 
 
@@ -324,7 +343,7 @@ class NavigationService:
         self._early: deque[tuple[Callable, str, messages.Message]] = deque()
         self._early_samples = 0
         self._ingest = threading.Lock()
-        self._pending: dict[str, list[messages.ImuBlock]] = {}
+        self._pending: dict[str, list[ImuItem]] = {}
         self._mag: PolledSubscriber | None = None
         self._pose_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
         self._flushing = threading.Lock()
@@ -528,10 +547,15 @@ class NavigationService:
                 standby.keep(payload, time.monotonic())
                 return
             self.devices.admit(dev)
-        if block is None:
-            block = messages.decode(payload, "imu")
-            check_message(block, self.service.limits)
-        self._pending.setdefault(dev, []).append(block)
+        item: ImuItem | None = block
+        if item is None:
+            item = messages.decode_sample(payload, "imu")
+            if item is not None:
+                check_sample(item)
+            else:
+                item = messages.decode(payload, "imu")
+                check_message(item, self.service.limits)
+        self._pending.setdefault(dev, []).append(item)
 
     def flush_imu(self) -> None:
         """Navigate the blocks routed since the last flush (what the imu subscription took off
