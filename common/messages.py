@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Container
 from dataclasses import dataclass, field
 from itertools import chain
 from typing import Any, ClassVar
@@ -369,24 +370,53 @@ def encode(message: Message) -> bytes:
     """msgpack bytes of a message, checked against its field table first."""
     kind = message.KIND
     payload: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind}
+    if kind in BLOCK_KINDS:
+        n = payload["n"] = len(message)
+        checked: set[str] = set()
+        for spec in FIELDS[kind]:
+            value = getattr(message, spec.name)
+            if value is None:
+                continue
+            listed = _listed_column(spec, value, n)
+            if listed is None:
+                payload[spec.name] = _encode_value(spec, value)
+            else:
+                payload[spec.name] = listed
+                checked.add(spec.name)
+        _check_columns(kind, payload, checked)
+        return msgpack.packb(payload, use_bin_type=True)
     for spec in FIELDS[kind]:
         value = getattr(message, spec.name)
         if value is None:
             continue
         payload[spec.name] = _encode_value(spec, value)
-    if kind in BLOCK_KINDS:
-        payload["n"] = len(message)
-        _check_columns(kind, payload)
-        return msgpack.packb(payload, use_bin_type=True)
     raw = msgpack.packb(payload, use_bin_type=True)
     decode(raw, kind)
     return raw
 
 
-def _check_columns(kind: str, payload: dict[str, Any]) -> None:
+def _listed_column(spec: Field, value: Any, n: int) -> list | None:
+    """A block column given as an array of its dtype and shape (n rows of its width), as
+    lists, when its values are finite where asked: checked on the array's type and shape, not
+    value by value. None for anything else (checked the long way)."""
+    if not spec.per_sample or type(value) is not np.ndarray:
+        return None
+    width = spec.width
+    if value.dtype != _DTYPES[spec.kind] or value.shape != ((n,) if width is None else (n, width)):
+        return None
+    listed = value.tolist()
+    if spec.finite and spec.kind == "float":
+        total = sum(listed) if width is None else sum(map(sum, listed))
+        if not math.isfinite(total):
+            return None
+    return listed
+
+
+def _check_columns(kind: str, payload: dict[str, Any], checked: Container[str] = ()) -> None:
     """PayloadError unless every column of an encoded block has n rows of its width and its
     values are of its kind (and finite where asked): what decode would refuse, checked on the
-    lists before packing, so that a block is not decoded again to check it."""
+    lists before packing, so that a block is not decoded again to check it. Columns named in
+    ``checked`` were checked as arrays (``_listed_column``)."""
     n = payload["n"]
     if n < 1:
         raise PayloadError(f"field 'n': expected a sample count >= 1, got {n!r}")
@@ -395,6 +425,8 @@ def _check_columns(kind: str, payload: dict[str, Any]) -> None:
         if value is None:
             if spec.required:
                 raise PayloadError(f"missing field {spec.name!r} in {kind!r} message")
+            continue
+        if spec.name in checked:
             continue
         if spec.per_sample or spec.width is not None:
             if not _small_column_ok(spec, value, n if spec.per_sample else None):

@@ -248,6 +248,10 @@ def test_encode_refuses_an_invalid_message():
     bad.gyr = np.zeros((2, 3))
     with pytest.raises(m.PayloadError, match="gyr"):
         m.encode(bad)
+    bad = imu_block(1)
+    bad.acc = np.array([[1.0, np.inf, -np.inf]])
+    with pytest.raises(m.PayloadError, match="acc.*non-finite"):
+        m.encode(bad)
 
 
 def test_json_schema_names_every_field():
