@@ -9,6 +9,7 @@ so a reply may carry counters outside the range; the asker keeps what it misses.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from collections.abc import Iterable, Mapping
@@ -119,16 +120,49 @@ class CounterRing:
             return self._samples
 
 
+class CounterStride:
+    """The counter step between consecutive samples of one stream: 1 for a stream at the packet
+    rate, k for one that is output every k-th packet (an MTi magnetometer at 100 Hz beside
+    inertial data at 400 Hz: 4). Learnt as the greatest common divisor of the forward steps,
+    trusted from the second step on (one step alone cannot tell a stride from a loss: until then
+    1). ``first_step`` is kept so that the verdict on it can be corrected; ``steps`` counts the
+    steps noted."""
+
+    __slots__ = ("_divisor", "first_step", "steps", "value")
+
+    def __init__(self) -> None:
+        self.value = 1
+        self.first_step: int | None = None
+        self._divisor = 0
+        self.steps = 0
+
+    def note(self, step: int) -> int:
+        """A forward step (the counter grew by ``step`` > 0); the stride to judge it by."""
+        self._divisor = math.gcd(self._divisor, step)
+        self.steps += 1
+        if self.steps == 1:
+            self.first_step = step
+        else:
+            self.value = self._divisor
+        return self.value
+
+    def reset(self) -> None:
+        """Learn again (the device restarted, perhaps with another output configuration)."""
+        self.__init__()
+
+
 class GapLedger:
     """The counter ranges one stream misses, fed with each block's counters as it arrives.
 
-    ``observe`` opens a range for every step of more than one; ``fill`` closes what recovered
+    ``observe`` opens a range for every step of more than the stream's stride (CounterStride);
+    a range holds the counters first, first + stride, ..., last. ``fill`` closes what recovered
     counters cover. A counter below the last seen one (a device restart) starts a new run and
     forgets the old run's open ranges. Each range remembers how often it was asked for.
     """
 
     def __init__(self) -> None:
         self.last: int | None = None
+        self.stride = CounterStride()
         self._ranges: list[list[int]] = []  # [first, last, attempts]
         self.opened = 0
         self.filled = 0
@@ -143,23 +177,41 @@ class GapLedger:
             if last is not None and value < last:
                 self.forgotten += self.missing
                 self._ranges = []
-            elif last is not None and value > last + 1:
-                self._ranges.append([last + 1, value - 1, 0])
-                opened.append((last + 1, value - 1))
-                self.opened += value - last - 1
+                self.stride.reset()
+            elif last is not None and value > last:
+                before = self.stride.value
+                stride = self.stride.note(value - last)
+                if stride != before:
+                    self._restride(before, stride)
+                if value > last + stride:
+                    self._ranges.append([last + stride, value - stride, 0])
+                    opened.append((last + stride, value - stride))
+                    self.opened += (value - last) // stride - 1
             last = value
         self.last = last
         return opened
+
+    def _restride(self, before: int, after: int) -> None:
+        """Open ranges laid out again for a new stride: each lies between two samples."""
+        kept = []
+        for first, last, attempts in self._ranges:
+            low, high = first - before + after, last + before - after
+            self.opened -= (last - first) // before + 1
+            if low <= high:
+                kept.append([low, high, attempts])
+                self.opened += (high - low) // after + 1
+        self._ranges = kept
 
     def fill(self, counters: Iterable[int]) -> int:
         """Recovered counters; how many of them were missing (each counted once)."""
         got = np.unique(np.asarray(list(counters), dtype=np.int64))
         if got.size == 0 or not self._ranges:
             return 0
+        stride = self.stride.value
         filled = 0
         kept: list[list[int]] = []
         for first, last, attempts in self._ranges:
-            inside = got[(got >= first) & (got <= last)]
+            inside = got[(got >= first) & (got <= last) & ((got - first) % stride == 0)]
             if inside.size == 0:
                 kept.append([first, last, attempts])
                 continue
@@ -167,8 +219,8 @@ class GapLedger:
             start = first
             for value in inside.tolist():
                 if value > start:
-                    kept.append([start, value - 1, attempts])
-                start = value + 1
+                    kept.append([start, value - stride, attempts])
+                start = value + stride
             if start <= last:
                 kept.append([start, last, attempts])
         self._ranges = kept
@@ -191,4 +243,4 @@ class GapLedger:
     @property
     def missing(self) -> int:
         """Counters still missing."""
-        return sum(b - a + 1 for a, b, _ in self._ranges)
+        return sum((b - a) // self.stride.value + 1 for a, b, _ in self._ranges)

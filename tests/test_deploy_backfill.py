@@ -62,6 +62,21 @@ def test_ledger_opens_ranges_for_gaps_and_fill_closes_them():
     assert ledger.missing == 0 and ledger.filled == 6 and ledger.opened == 6
 
 
+def test_ledger_of_a_stream_on_every_fourth_counter_opens_ranges_for_its_own_samples_only():
+    ledger = backfill.GapLedger()
+    assert ledger.observe([0]) == []
+    assert ledger.observe([4]) == [(1, 3)]
+    assert ledger.observe([8]) == []
+    assert ledger.stride.value == 4 and ledger.missing == 0 and ledger.opened == 0
+    assert ledger.observe([20, 24]) == [(12, 16)]
+    assert ledger.missing == 2 and ledger.opened == 2
+    assert ledger.fill([13, 14, 16]) == 1
+    assert ledger.ranges() == [(12, 12)]
+    assert ledger.fill([12]) == 1 and ledger.missing == 0
+    ledger.observe([2, 3])
+    assert ledger.stride.value == 1
+
+
 def test_ledger_asks_each_range_at_most_max_attempts_times():
     ledger = backfill.GapLedger()
     ledger.observe([1, 5])

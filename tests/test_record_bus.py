@@ -83,7 +83,8 @@ MALFORMED = [
 
 
 def traffic() -> list[tuple[str, bytes]]:
-    """A session's worth of messages: imu with a 5-sample counter gap, mag, poses, bad payloads."""
+    """A session's worth of messages: imu with a 5-sample counter gap, mag on every fourth
+    counter (a magnetometer at a quarter of the packet rate: no loss), poses, bad payloads."""
     imu_key, mag_key, pose_key = keys.imu(NS, DEV), keys.mag_raw(NS, DEV), keys.pose(NS, DEV)
     sent = []
     counter = 0
@@ -92,7 +93,7 @@ def traffic() -> list[tuple[str, bytes]]:
             counter += 5
         sent.append((imu_key, imu_block(counter, 1 + i % 3)))
         counter += 1 + i % 3
-        sent.append((mag_key, mag_block(i)))
+        sent.append((mag_key, mag_block(4 * i)))
         if i % 10 == 0:
             sent.append((pose_key, pose_block(i)))
         if i % 25 == 7:
@@ -198,6 +199,8 @@ def test_record_replay_record_gives_identical_payloads_in_order(tmp_path, router
             details = status.details
             imu_key = keys.imu(NS, DEV)
             assert details["keys"][imu_key]["lost_samples"] == 5
+            assert details["keys"][keys.mag_raw(NS, DEV)]["lost_samples"] == 0
+            assert keys.mag_raw(NS, DEV) not in details["missing"]
             assert details["keys"][imu_key]["messages"] == sum(k == imu_key for k, _ in sent)
             assert details["keys"][imu_key]["bytes"] == sum(len(p) for k, p in sent if k == imu_key)
             assert details["current_file"].endswith(".mcap")

@@ -300,6 +300,18 @@ def test_counter_gaps():
     assert gaps.lost == 3
 
 
+def test_counter_gaps_of_a_stream_on_every_fourth_counter():
+    gaps = schemas.CounterGaps()
+    assert gaps.update([100]) == 0
+    assert gaps.update([104]) == 3
+    assert gaps.update([108, 112]) == -3
+    assert gaps.lost == 0 and gaps.stride.value == 4
+    assert gaps.update([124]) == 2
+    assert gaps.update([0, 1]) == 0
+    assert gaps.update([3]) == 1
+    assert gaps.lost == 3
+
+
 def test_files_pass_the_mcap_readers_crc_checks_and_message_indexes_point_at_messages(tmp_path):
     writer = rotation.RecordingWriter(tmp_path, chunk_bytes=2500)
     for i in range(120):

@@ -20,6 +20,7 @@ from typing import Any, NamedTuple
 import msgpack
 
 from common import messages
+from common.backfill import CounterStride
 from common.limits import MAX_SAMPLE_RATE_HZ
 
 SCHEMA_ENCODING = "jsonschema"
@@ -116,10 +117,12 @@ def _first_host_time_ns(t_host: Any) -> int | None:
 class CounterGaps:
     """Samples missing from one key's stream, from its unwrapped packet ``counter`` column.
 
-    A step of k > 1 between consecutive counters counts k - 1 lost samples; a counter that does not
-    increase (a device restart, a replay started again), or one that jumps ahead by more than
-    MAX_COUNTER_JUMP (more than a minute of samples at the highest device rate: a restarted or
-    forged stream, not a loss), starts a new run without counting, counted in ``jumps``.
+    A step of k strides between consecutive counters counts k - 1 lost samples (the stride:
+    ``common.backfill.CounterStride``, 4 for a magnetometer at a quarter of the packet rate); a
+    counter that does not increase (a device restart, a replay started again), or one that
+    jumps ahead by more than MAX_COUNTER_JUMP (more than a minute of samples at the highest
+    device rate: a restarted or forged stream, not a loss), starts a new run without counting,
+    counted in ``jumps``.
     """
 
     MAX_COUNTER_JUMP = 60 * MAX_SAMPLE_RATE_HZ
@@ -128,21 +131,37 @@ class CounterGaps:
         self.last: int | None = None
         self.lost = 0
         self.jumps = 0
+        self.stride = CounterStride()
+        self._first_lost = 0
 
     def update(self, counters: Any) -> int:
-        """Feed one block's counter column; returns the samples lost before and inside it."""
+        """Feed one block's counter column; returns the samples lost before and inside it
+        (negative when a stride learnt now shows that the first step lost fewer)."""
         if not isinstance(counters, list):
             return 0
         lost = 0
         last = self.last
+        stride = self.stride
         for value in counters:
             if type(value) is not int:
                 continue
-            if last is not None and value > last + 1:
-                if value - last - 1 > self.MAX_COUNTER_JUMP:
+            if last is not None and value < last:
+                stride.reset()
+                self._first_lost = 0
+            elif last is not None and value > last:
+                step = value - last
+                before = stride.value
+                after = stride.note(step)
+                if after != before and self._first_lost:
+                    lost -= self._first_lost - (stride.first_step // after - 1)
+                    self._first_lost = 0
+                if step > self.MAX_COUNTER_JUMP:
                     self.jumps += 1
-                else:
-                    lost += value - last - 1
+                elif step > after:
+                    missing = step // after - 1
+                    lost += missing
+                    if stride.steps == 1:
+                        self._first_lost = missing
             last = value
         self.last = last
         self.lost += lost

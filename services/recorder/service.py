@@ -213,7 +213,8 @@ class Recorder:
                 stream.ledger.observe(counters)
             if lost:
                 self.lost_total += lost
-                log.warning("counter_gap key=%s lost_samples=%d", key, lost)
+                if lost > 0:
+                    log.warning("counter_gap key=%s lost_samples=%d", key, lost)
         if found.body is not None:
             self._record_foxglove(key, found.body, publish_ns)
             if stream.fits:
