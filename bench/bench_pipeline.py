@@ -6,8 +6,9 @@ Per (N, K) it prints the pose latency (p50/p99, from the publisher's put of a sa
 arrival of its pose at a subscriber), the samples lost anywhere (navigation, calibration,
 recorder), how far the publisher fell behind its real-time schedule (back-pressure), and the CPU
 of every process over the measured window. Baselines in the same run: a process that only
-receives the same imu stream (the floor of taking it off the bus in Python) and the filter
-kernel alone on the same samples; and the wall time of a put beside a busy Python thread under
+receives the same imu stream (the floor of taking it off the bus in Python; measured alone
+before the services start, so that it takes no CPU from them) and the filter kernel alone on
+the same samples; and the wall time of a put beside a busy Python thread under
 CPython's 5 ms switch interval and the services' 1 ms (the wait for the GIL after a put). Then
 the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K, and
 the top entries of a profile of one navigation instance. The machine is shared: the figures
@@ -47,6 +48,8 @@ ROOT = Path(__file__).resolve().parents[1]
 P99_LIMIT_MS = 10.0
 BEHIND_LIMIT_S = 0.05
 WARMUP_S = 2.0
+FLOOR_S = 5.0
+FLOOR_LABEL = "bus floor (imu only, measured alone)"
 CLOCK_HZ = os.sysconf("SC_CLK_TCK")
 
 
@@ -295,6 +298,32 @@ def kernel_us_per_sample(fleet: FleetWalk) -> float:
     return (time.process_time() - started) / (n - 1) * 1e6
 
 
+def bus_floor(endpoint: str, n: int, rate: float, seconds: float, folder: Path) -> float:
+    """CPU (cores) of a process that only takes the fleet's imu off the bus, measured over
+    ``seconds`` with nothing else subscribed, before the services start (so that it takes no
+    CPU from them)."""
+    floor = subprocess.Popen(
+        [sys.executable, __file__, "--floor", "--endpoint", endpoint], cwd=ROOT,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        time.sleep(1.0)
+        publisher = subprocess.Popen(
+            [sys.executable, __file__, "--publish", "--endpoint", endpoint, "--n", str(n),
+             "--seconds", str(seconds), "--rate", str(rate),
+             "--sent", str(folder / "floor-sent.npy")],
+            cwd=ROOT, start_new_session=True,
+        )  # fmt: skip
+        time.sleep(0.5 + WARMUP_S)
+        before = cpu_s(floor.pid)
+        time.sleep(seconds)
+        used = (cpu_s(floor.pid) - before) / seconds
+        publisher.wait(seconds + 120)
+    finally:
+        stop(floor)
+    return used
+
+
 def run_config(
     n: int,
     k: int,
@@ -316,6 +345,11 @@ def run_config(
     names: dict[str, tuple[str, str]] = {}
     procs["router"] = magstep("router", "--listen", endpoint, log=folder / "router.log")
     time.sleep(0.5)
+    try:
+        floor_cpu = bus_floor(endpoint, n, rate, min(seconds, FLOOR_S), folder)
+    except BaseException:
+        stop(procs["router"])
+        raise
     procs["calibration"] = magstep("calib", "serve", "--store", str(store), *connect,
                                    "--instance", "cal", log=folder / "calibration.log")  # fmt: skip
     names["calibration"] = ("calibration", "cal")
@@ -336,10 +370,6 @@ def run_config(
         procs["recorder"] = magstep("record", "--out", str(folder / "rec"), *connect,
                                     "--instance", "rec", log=folder / "recorder.log")  # fmt: skip
         names["recorder"] = ("recorder", "rec")
-    floor = subprocess.Popen(
-        [sys.executable, __file__, "--floor", "--endpoint", endpoint], cwd=ROOT,
-        start_new_session=True,
-    )  # fmt: skip
     arrivals: list[tuple[float, bytes]] = []
     result: dict = {"n": n, "k": k}
     try:
@@ -368,8 +398,7 @@ def run_config(
             )  # fmt: skip
             started = time.monotonic()
             time.sleep(0.5 + WARMUP_S)
-            pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid,
-                    "bus floor (imu only)": floor.pid}  # fmt: skip
+            pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid}
             before = {label: cpu_s(pid) for label, pid in pids.items()}
             window_start = time.time()
             time.sleep(seconds)
@@ -382,9 +411,9 @@ def run_config(
     finally:
         for label in reversed(list(procs)):
             stop(procs[label])
-        stop(floor)
     sent = np.load(folder / "sent.npy")
     result["cpu"] = {label: (after[label] - before[label]) / seconds for label in after}
+    result["cpu"][FLOOR_LABEL] = floor_cpu
     count = int(np.sum(np.isfinite(sent[0])))
     index = np.arange(sent.shape[1])
     schedule = sent[0, 0] + index / rate
@@ -449,7 +478,7 @@ def print_result(r: dict) -> None:
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())
     print(f"          CPU (% of a core): {cpu}")
     navs = [v for label, v in r["cpu"].items() if label.startswith("navigation")]
-    floor = r["cpu"]["bus floor (imu only)"]
+    floor = r["cpu"][FLOOR_LABEL]
     rate = r["imu_sent"] / max(r["wall_s"], 1e-9)
     per_device = sum(navs) / r["n"] * 100
     print(f"          navigation {per_device:.2f}% of a core per device; all instances "
@@ -552,7 +581,7 @@ def main() -> int:
         print(
             f"calibration idle (no session, no fit), N=10: "
             f"{100 * idle['cpu']['calibration'] / 10:.2f}% of a core per device "
-            f"(bus floor of one imu receiver {100 * idle['cpu']['bus floor (imu only)']:.1f}%)"
+            f"(bus floor of one imu receiver {100 * idle['cpu'][FLOOR_LABEL]:.1f}%)"
         )
         if args.profile_devices:
             folder = Path(tmp) / "profile"
