@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Container
 from dataclasses import dataclass, field
 from itertools import chain
 from typing import Any, ClassVar
@@ -372,18 +371,28 @@ def encode(message: Message) -> bytes:
     payload: dict[str, Any] = {"v": SCHEMA_VERSION, "type": kind}
     if kind in BLOCK_KINDS:
         n = payload["n"] = len(message)
-        checked: set[str] = set()
-        for spec in FIELDS[kind]:
-            value = getattr(message, spec.name)
+        if n < 1:
+            raise PayloadError(f"field 'n': expected a sample count >= 1, got {n!r}")
+        unchecked = []
+        for spec, name, dtype, shape, finite, flat in _ENCODE_PLANS[kind]:
+            value = getattr(message, name)
             if value is None:
+                if spec.required:
+                    raise PayloadError(f"missing field {name!r} in {kind!r} message")
                 continue
-            listed = _listed_column(spec, value, n)
-            if listed is None:
-                payload[spec.name] = _encode_value(spec, value)
-            else:
-                payload[spec.name] = listed
-                checked.add(spec.name)
-        _check_columns(kind, payload, checked)
+            if (
+                dtype is not None
+                and type(value) is np.ndarray
+                and value.dtype == dtype
+                and value.shape == (n, *shape)
+            ):
+                listed = value.tolist()
+                if not finite or math.isfinite(sum(listed) if flat else sum(map(sum, listed))):
+                    payload[name] = listed
+                    continue
+            payload[name] = _encode_value(spec, value)
+            unchecked.append(spec)
+        _check_columns(payload, unchecked)
         return msgpack.packb(payload, use_bin_type=True)
     for spec in FIELDS[kind]:
         value = getattr(message, spec.name)
@@ -395,39 +404,27 @@ def encode(message: Message) -> bytes:
     return raw
 
 
-def _listed_column(spec: Field, value: Any, n: int) -> list | None:
-    """A block column given as an array of its dtype and shape (n rows of its width), as
-    lists, when its values are finite where asked: checked on the array's type and shape, not
-    value by value. None for anything else (checked the long way)."""
-    if not spec.per_sample or type(value) is not np.ndarray:
-        return None
-    width = spec.width
-    if value.dtype != _DTYPES[spec.kind] or value.shape != ((n,) if width is None else (n, width)):
-        return None
-    listed = value.tolist()
-    if spec.finite and spec.kind == "float":
-        total = sum(listed) if width is None else sum(map(sum, listed))
-        if not math.isfinite(total):
-            return None
-    return listed
-
-
-def _check_columns(kind: str, payload: dict[str, Any], checked: Container[str] = ()) -> None:
-    """PayloadError unless every column of an encoded block has n rows of its width and its
-    values are of its kind (and finite where asked): what decode would refuse, checked on the
-    lists before packing, so that a block is not decoded again to check it. Columns named in
-    ``checked`` were checked as arrays (``_listed_column``)."""
-    n = payload["n"]
-    if n < 1:
-        raise PayloadError(f"field 'n': expected a sample count >= 1, got {n!r}")
+def _encode_plan(kind: str) -> tuple[tuple[Any, ...], ...]:
+    """Per field of a block kind, what encode takes as checked when it comes as an array: the
+    field, its name, the array's dtype and row shape (dtype None: not such a column), whether
+    its values must be finite, and whether a row is one value."""
+    plan = []
     for spec in FIELDS[kind]:
-        value = payload.get(spec.name)
-        if value is None:
-            if spec.required:
-                raise PayloadError(f"missing field {spec.name!r} in {kind!r} message")
-            continue
-        if spec.name in checked:
-            continue
+        column = spec.per_sample and spec.kind in _DTYPES and not isinstance(spec.width, tuple)
+        dtype = _DTYPES[spec.kind] if column else None
+        shape = () if spec.width is None else (spec.width,)
+        finite = spec.finite and spec.kind == "float"
+        plan.append((spec, spec.name, dtype, shape, finite, spec.width is None))
+    return tuple(plan)
+
+
+def _check_columns(payload: dict[str, Any], specs: list[Field]) -> None:
+    """PayloadError unless each of these fields of an encoded block (n rows of its width, of
+    its kind, finite where asked) is what decode would take: checked on the lists before
+    packing, so that a block is not decoded again to check it."""
+    n = payload["n"]
+    for spec in specs:
+        value = payload[spec.name]
         if spec.per_sample or spec.width is not None:
             if not _small_column_ok(spec, value, n if spec.per_sample else None):
                 _check_array(spec, value, n)
@@ -622,6 +619,7 @@ def block_of_samples(kind: str, samples: list[dict[str, Any]]) -> Message:
 
 
 _ONE_SAMPLE_PLANS = {kind: _one_sample_plan(kind) for kind in BLOCK_KINDS}
+_ENCODE_PLANS = {kind: _encode_plan(kind) for kind in BLOCK_KINDS}
 
 
 def decode(payload: bytes, expected: str | None = None) -> Message:
