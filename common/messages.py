@@ -529,7 +529,7 @@ def _unpack(payload: bytes) -> dict[str, Any]:
 
 
 def _one_sample_plan(kind: str) -> tuple[tuple[Any, ...], ...]:
-    """Per field of a block kind, what _one_sample_values checks: name, required, column
+    """Per field of a block kind, what _one_sample_fields checks: name, required, column
     width (0: one value per sample, None: not a column), accepted types, finite, dtype."""
     plan = []
     for spec in FIELDS[kind]:
@@ -540,11 +540,14 @@ def _one_sample_plan(kind: str) -> tuple[tuple[Any, ...], ...]:
     return tuple(plan)
 
 
-def _one_sample_fields(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
+def _one_sample_fields(
+    kind: str, obj: dict[str, Any], arrays: bool = False
+) -> dict[str, Any] | None:
     """The fields of a one-sample block map when each is well formed, a column as its one
-    sample's value (a number, or a list of the column's width); None otherwise (the general
-    path then says what is wrong). A live device sends one sample per message, so this is the
-    path of nearly every payload."""
+    sample's value (a number, or a list of the column's width) or, with ``arrays``, as decode
+    returns it (an array of one row); None otherwise (the general path then says what is
+    wrong). A live device sends one sample per message, so this is the path of nearly every
+    payload."""
     values: dict[str, Any] = {}
     for spec, name, required, width, accepted, finite in _ONE_SAMPLE_PLANS[kind]:
         value = obj.get(name)
@@ -564,20 +567,8 @@ def _one_sample_fields(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
             return None
         if finite and not math.isfinite(sum(row)):
             return None
-        values[name] = value[0]
+        values[name] = np.array(value, dtype=_DTYPES[spec.kind]) if arrays else value[0]
     return values
-
-
-def _one_sample_values(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
-    """The fields of a one-sample block as decode returns them (columns as arrays of one row),
-    or None as _one_sample_fields."""
-    fields = _one_sample_fields(kind, obj)
-    if fields is None:
-        return None
-    for spec, name, _, width, _, _ in _ONE_SAMPLE_PLANS[kind]:
-        if width is not None and name in fields:
-            fields[name] = np.array([fields[name]], dtype=_DTYPES[spec.kind])
-    return fields
 
 
 def decode_sample(payload: bytes, kind: str) -> dict[str, Any] | None:
@@ -634,7 +625,7 @@ def decode(payload: bytes, expected: str | None = None) -> Message:
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise PayloadError(f"field 'n': expected a sample count >= 1, got {n!r}")
         if n == 1:
-            fast = _one_sample_values(kind, obj)
+            fast = _one_sample_fields(kind, obj, arrays=True)
             if fast is not None:
                 return TYPES[kind](**fast)
     values: dict[str, Any] = {}
