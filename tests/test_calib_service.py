@@ -438,3 +438,18 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
         for process in services.values():
             stop_process(process)
         session.close()
+
+
+def test_the_recent_raw_readings_are_the_newest_in_order():
+    from services.calibration.service import RECENT_RAW, DeviceState
+
+    state = DeviceState()
+    assert state.recent_raw.shape == (0, 3)
+    readings = np.arange(3 * (RECENT_RAW + 100), dtype=float).reshape(-1, 3)
+    state.keep_raw(readings[:3])
+    np.testing.assert_array_equal(state.recent_raw, readings[:3])
+    for row in readings[3:]:
+        state.keep_raw(row[None, :])
+    np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])
+    state.keep_raw(readings)
+    np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])

@@ -180,11 +180,23 @@ class DeviceState:
     on the first corrected block) and its most recent raw readings."""
 
     publisher: Any = None
-    recent_raw: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    raw_ring: np.ndarray = field(default_factory=lambda: np.empty((RECENT_RAW, 3)))
+    raw_kept: int = 0
 
     def keep_raw(self, readings: np.ndarray) -> None:
-        """Keep the newest RECENT_RAW readings."""
-        self.recent_raw = np.concatenate((self.recent_raw, readings))[-RECENT_RAW:]
+        """Keep the newest RECENT_RAW readings (a ring: nothing is copied but the readings)."""
+        ring = self.raw_ring
+        for row in readings[-RECENT_RAW:]:
+            ring[self.raw_kept % RECENT_RAW] = row
+            self.raw_kept += 1
+
+    @property
+    def recent_raw(self) -> np.ndarray:
+        """The newest RECENT_RAW readings at most, oldest first, (k, 3)."""
+        if self.raw_kept <= RECENT_RAW:
+            return self.raw_ring[: self.raw_kept].copy()
+        start = self.raw_kept % RECENT_RAW
+        return np.concatenate((self.raw_ring[start:], self.raw_ring[:start]))
 
 
 class CalibrationService:
