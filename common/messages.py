@@ -593,24 +593,32 @@ def block_of_samples(kind: str, samples: list[dict[str, Any]]) -> Message:
     """One ``kind`` block of samples as ``decode_sample`` gives them, in order; what is not a
     column is taken from the first. ValueError when an optional column is in some of them only."""
     first = samples[0]
+    one = len(samples) == 1
     values: dict[str, Any] = {}
-    for spec, name, _, width, _, _ in _ONE_SAMPLE_PLANS[kind]:
-        if width is None:
-            if name in first:
-                values[name] = first[name]
+    for name, dtype in _SAMPLE_FIELDS[kind]:
+        if name not in first:
+            if not one and any(name in sample for sample in samples):
+                raise ValueError(f"column {name!r} is in some of the samples only")
             continue
-        try:
-            column = [sample[name] for sample in samples]
-        except KeyError:
-            if any(name in sample for sample in samples):
+        if dtype is None:
+            values[name] = first[name]
+        elif one:
+            values[name] = np.array([first[name]], dtype=dtype)
+        else:
+            try:
+                values[name] = np.array([sample[name] for sample in samples], dtype=dtype)
+            except KeyError:
                 raise ValueError(f"column {name!r} is in some of the samples only") from None
-            continue
-        values[name] = np.array(column, dtype=_DTYPES[spec.kind])
     return TYPES[kind](**values)
 
 
 _ONE_SAMPLE_PLANS = {kind: _one_sample_plan(kind) for kind in BLOCK_KINDS}
 _ENCODE_PLANS = {kind: _encode_plan(kind) for kind in BLOCK_KINDS}
+_SAMPLE_FIELDS = {
+    kind: tuple((s.name, _DTYPES[s.kind] if s.per_sample else None) for s in FIELDS[kind])
+    for kind in BLOCK_KINDS
+}
+"""Per field of a block kind: its name and, for a column, its dtype (None: not a column)."""
 
 
 def decode(payload: bytes, expected: str | None = None) -> Message:
