@@ -49,7 +49,15 @@ from common.sim.scenarios import walk_rectangle  # noqa: E402
 from common.sim.sensors import ImuModel, MagnetometerModel, simulate  # noqa: E402
 
 FOOT = ROOT.parent / "shared" / "data" / "foot"
-EARLIER = {label: NavParams().with_(**change) for label, change in EARLIER_DEFAULTS.items()}
+SECOND = {
+    "second cross-validated defaults (trailing hold)": {
+        "auto_alpha": 0.5, "auto_factor": 0.15, "auto_memory_s": 0.15, "auto_peak_memory_s": 0.5,
+        "window_s": 0.03, "zupt_std_m_s": 0.007, "min_stance_s": 0.03, "stance_hold": "trailing",
+    },
+}  # fmt: skip
+EARLIER = {
+    label: NavParams().with_(**change) for label, change in {**SECOND, **EARLIER_DEFAULTS}.items()
+}
 ALTERNATIVES = {
     "shipped defaults": NavParams(),
     **EARLIER,
@@ -91,7 +99,7 @@ def candidate_table(changes, scores, loop_scores, excess, loops) -> None:
     for i, change in enumerate(changes):
         armse = scores[i, :, 0]
         ends = " | ".join(f"{end:.3f}" for end in loop_scores[i, :, 1])
-        text = ", ".join(f"{k}={v:g}" for k, v in change.items())
+        text = ", ".join(f"{k}={v}" for k, v in change.items())
         sim = simulated(NavParams().with_(**change))
         print(f"| {i} | {text} | {objective(armse):.4f} | {np.median(armse):.4f} | "
               f"{armse.max():.3f} | {ends} | {excess[i]:.3f} | "

@@ -123,6 +123,82 @@ def test_streaming_equals_batch_and_blocks():
     assert 0.3 < batch.stance.mean() < 0.8
 
 
+RATE_HZ = 200.0
+HOLD_SAMPLES = 6  # min_stance_s = 0.03 s at 200 Hz
+RUNS = ((3, 0), (30, 0), (6, 0), (5, 0), (12, 4), (20, 10), (7, 3))
+"""Rests between swings of 40 samples, as (samples at rest, of which the first move slowly)."""
+
+
+def rests_between_swings():
+    """A sensor at rest for 1 s, then the RUNS: each a swing (fast rotation) and a rest whose
+    first samples turn at 0.095 rad/s (statistic 0.3 × the threshold with a one-sample window)."""
+    t0, acc, gyr, _ = static(n=int(RATE_HZ), rate=RATE_HZ)
+    acc, gyr = [acc], [gyr]
+    for n, slow in RUNS:
+        _, a, g, _ = static(n=40 + n, rate=RATE_HZ, seed=n + slow)
+        g[:40, 1] += 3.0
+        g[40 : 40 + slow, 0] += 0.0956
+        acc.append(a)
+        gyr.append(g)
+    acc, gyr = np.vstack(acc), np.vstack(gyr)
+    return np.arange(len(acc)) / RATE_HZ, acc, gyr
+
+
+def runs_of(flags):
+    """(start, stop) of each run of True."""
+    edges = np.diff(np.concatenate([[0], flags.astype(int), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
+
+
+@pytest.mark.parametrize("hold", ["trailing", "look_ahead", "quiet_onset"])
+def test_stance_holds_refuse_short_runs_and_trim_or_keep_the_rest(hold):
+    t, acc, gyr = rests_between_swings()
+    detector = NavParams(window=1, auto_threshold=False, threshold=1e4)
+    raw = navigate(t, acc, gyr, params=detector.with_(min_stance_s=0.0)).stance
+    held = navigate(t, acc, gyr, params=detector.with_(stance_hold=hold)).stance
+    rest_runs = runs_of(raw)[1:]  # the first is the alignment
+    assert [stop - start for start, stop in rest_runs] == [n for n, _ in RUNS]
+    expected = raw.copy()
+    for (start, stop), (n, slow) in zip(rest_runs, RUNS, strict=True):
+        quiet_s, held_until = 0.0, stop
+        for k in range(start, stop):  # the trailing hold: stance once the run has lasted 30 ms
+            quiet_s += t[k] - t[k - 1]
+            if quiet_s >= 0.03:
+                held_until = k
+                break
+        if hold == "look_ahead":
+            expected[start:stop] = n >= HOLD_SAMPLES  # whole or none
+        elif hold == "trailing":
+            expected[start:held_until] = False
+        else:  # or from HOLD_SAMPLES - 1 before the first quiet sample
+            expected[start : min(held_until, start + slow - HOLD_SAMPLES + 1)] = False
+    assert np.array_equal(held, expected), [
+        (start, stop, held[start:stop].astype(int).tolist()) for start, stop in rest_runs
+    ]
+
+
+@pytest.mark.parametrize("hold, delay", [("trailing", 0), ("look_ahead", 5), ("quiet_onset", 5)])
+def test_the_look_ahead_delays_the_filter_output_but_not_the_causal_pose(hold, delay):
+    t, acc, gyr = rests_between_swings()
+    params = NavParams(window=7, stance_hold=hold)
+    nav = Navigator(params)
+    produced = 0
+    for k in range(len(t)):
+        produced += len(nav.push_rows(t[k], acc[k], gyr[k]))
+        if k >= 20:
+            assert produced == k + 1 - 3 - delay, k  # half window, then the look-ahead
+            assert K.OUT.get(nav.predict_row(), "t")[0] == t[k]
+    tail = nav.finish_rows()
+    assert produced + len(tail) == len(t)
+    assert np.array_equal(tail[:, K.OUT.t], t[len(t) - len(tail) :])
+    snapshot = nav.snapshot()
+    resumed = Navigator(params)
+    resumed.restore(snapshot)
+    later = t[-1] + (1 + np.arange(40)) / RATE_HZ
+    out = resumed.push_rows(later, acc[:40], gyr[:40])
+    assert len(out) == 40 - 3 - delay
+
+
 def test_duplicates_repeats_gaps_backwards_and_non_finite_are_counted():
     t, acc, gyr, _ = static(n=1000)
     keep = np.ones(len(t), bool)
@@ -236,6 +312,9 @@ def test_bad_parameters_rejected():
         ({"inclination_deg": math.nan}, "inclination_deg must be a finite number, not nan"),
         ({"gravity_m_s2": 0.0}, "gravity_m_s2 must be None or a positive number, not 0.0"),
         ({"field_ut": -50.0}, "field_ut must be None (or 0: learnt at the alignment)"),
+        ({"stance_hold": "ahead"}, "stance_hold must be one of ['look_ahead', 'quiet_onset', "),
+        ({"stance_release_ratio": -0.1}, "stance_release_ratio must be zero or a positive"),
+        ({"min_stance_s": math.inf}, "min_stance_s must be zero or a positive number, not inf"),
     ],
 )
 def test_out_of_range_parameters_are_refused_naming_the_field(change, message):

@@ -15,6 +15,9 @@ from common.ins.reference import navigate_reference
     [
         NavParams(),
         NavParams(auto_alpha=0.5, auto_factor=0.5, min_stance_s=0.04),
+        NavParams(stance_hold="trailing"),
+        NavParams(stance_hold="look_ahead", min_stance_s=0.05),
+        NavParams(stance_hold="quiet_onset", stance_release_ratio=0.3),
         NavParams(auto_alpha=0.0, min_stance_s=0.0),
         NavParams(zaru=True, auto_threshold=False),
     ],

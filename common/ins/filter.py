@@ -1,9 +1,10 @@
 """Foot-mounted navigation: streaming and batch interfaces over the compiled kernel.
 
 `Navigator.push(t, acc, gyr, mag)` takes one sample (or a block) and returns the navigation
-output of the samples completed so far (each sample completes half a detector window later);
-`Navigator.finish()` completes the rest. `navigate(t, acc, gyr, mag)` does the same over whole
-arrays. Both run the same kernel (common.ins.kernel), so they give identical results.
+output of the samples completed so far (each sample completes half a detector window and the
+stance look-ahead later); `Navigator.finish()` completes the rest. `navigate(t, acc, gyr, mag)`
+does the same over whole arrays. Both run the same kernel (common.ins.kernel), so they give
+identical results.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from common.ins import kernel as K
 from common.ins.strapdown import STANDARD_GRAVITY_M_S2, normal_gravity_m_s2
 
 DETECTORS = {"shoe": 0, "angular_rate": 1, "moving_variance": 2}
+STANCE_HOLDS = {"trailing": 0, "look_ahead": 1, "quiet_onset": 2}
 POSITIVE_PARAMS = (
     "acc_noise", "gyro_noise", "init_pos_std_m", "init_vel_std_m_s", "init_tilt_std_rad",
     "init_yaw_std_rad", "init_acc_bias_std", "init_gyro_bias_std", "zupt_std_m_s",
@@ -27,7 +29,10 @@ POSITIVE_PARAMS = (
     "auto_factor", "auto_memory_s", "auto_peak_memory_s", "auto_max", "max_dt_s", "gap_factor",
     "mag_heading_std_rad", "mag_norm_tolerance", "mag_inclination_tolerance_deg", "mag_gate_chi2",
 )  # fmt: skip
-NON_NEGATIVE_PARAMS = ("acc_bias_rw", "gyro_bias_rw", "align_max_s", "min_swing_s", "min_stance_s")
+NON_NEGATIVE_PARAMS = (
+    "acc_bias_rw", "gyro_bias_rw", "align_max_s", "min_swing_s", "min_stance_s",
+    "stance_release_ratio",
+)  # fmt: skip
 FINITE_PARAMS = ("latitude_deg", "height_m", "inclination_deg", "declination_deg")
 PARAM_RULES = (
     (POSITIVE_PARAMS, lambda value: value > 0, "a positive number"),
@@ -39,6 +44,8 @@ PARAM_RULES = (
 G_M_S2 = STANDARD_GRAVITY_M_S2
 FLAG_OUTPUTS = ("stance", "heading_update")
 MAX_WINDOW = 65
+RING_LENGTH = MAX_WINDOW + K.MAX_LOOK_AHEAD
+"""Samples the kernel's ring holds: the widest detector window and the longest look-ahead."""
 
 
 @dataclass
@@ -55,7 +62,12 @@ class NavParams:
     auto_threshold the gait-adaptive one, auto_factor × floor^(1−auto_alpha) × peak^auto_alpha
     between the quietest statistic of the last stance (floor, memory auto_memory_s) and the
     liveliest of the last swing (peak, memory auto_peak_memory_s), never below `threshold` nor
-    above auto_max; stance once the statistic has stayed under it for min_stance_s. The detector
+    above auto_max. The stance hold refuses stances shorter than min_stance_s: "look_ahead" (the
+    default) decides each sample once the min_stance_s of samples after it are classified, so a
+    run of at least round(min_stance_s × rate) raw-stance samples is stance from its first sample
+    to its last (the filter's output comes that much later; the live causal pose does not wait,
+    common.ins.causal); "trailing" starts stance once the run has lasted min_stance_s, dropping
+    its first samples, with no wait. The detector
     defaults and zupt_std_m_s were chosen by leave-one-day-out cross-validation over 25 VICON
     walks, guarded by three closed loops (common.ins.tuning, bench/bench_ins_accuracy.py); they
     serve files and the live service alike.
@@ -83,7 +95,7 @@ class NavParams:
     zaru: bool = False
     detector: str = "shoe"
     window: int = 0
-    window_s: float = 0.03
+    window_s: float = 0.028
     threshold: float = 1e4
     detector_acc_std: float = 0.01
     detector_gyro_std: float = math.radians(0.1)
@@ -98,6 +110,8 @@ class NavParams:
     gap_factor: float = 1.6
     min_swing_s: float = 0.15
     min_stance_s: float = 0.03
+    stance_hold: str = "quiet_onset"
+    stance_release_ratio: float = 0.05
     mag: bool = False
     field_ut: float | None = None
     inclination_deg: float = 0.0
@@ -117,6 +131,10 @@ class NavParams:
         """The kernel's parameter vector (layout in common.ins.kernel)."""
         if self.detector not in DETECTORS:
             raise ValueError(f"detector must be one of {sorted(DETECTORS)}, not {self.detector!r}")
+        if self.stance_hold not in STANCE_HOLDS:
+            raise ValueError(
+                f"stance_hold must be one of {sorted(STANCE_HOLDS)}, not {self.stance_hold!r}"
+            )
         if self.window < 0 or (self.window > 0 and self.window % 2 == 0):
             raise ValueError(f"window must be 0 (use window_s) or odd, not {self.window}")
         if self.window > MAX_WINDOW:
@@ -137,6 +155,7 @@ class NavParams:
         derived = {
             "gravity": normal_gravity_m_s2(self.latitude_deg, self.height_m) if g is None else g,
             "detector": DETECTORS[self.detector],
+            "stance_hold": STANCE_HOLDS[self.stance_hold],
             "half_window": self.window // 2 if self.window else -1,
             "max_half_window": MAX_WINDOW // 2,
             "field_ut": self.field_ut or 0.0,
@@ -240,8 +259,8 @@ class Navigator:
         self._si = np.zeros(K.N_ISTATE, dtype=np.int64)
         self._P = np.zeros((15, 15))
         self._M = np.zeros((K.N_WORK, 15, 15))
-        self._ring = np.zeros((MAX_WINDOW, K.N_RING))
-        self._out1 = np.zeros((1, K.N_OUT))
+        self._ring = np.zeros((RING_LENGTH, K.N_RING))
+        self._out1 = np.zeros((1 + RING_LENGTH, K.N_OUT))
         self._nan3 = np.full((1, 3), np.nan)
         K.reset(self._prm, self._sf, self._si, self._P)
 
@@ -273,7 +292,7 @@ class Navigator:
         """push_rows for columns that are already float64 and C-contiguous, t (n,), acc, gyr and
         mag (n, 3) (NaN rows for no magnetometer): the live path, without conversion."""
         n = t.shape[0]
-        out = self._out1 if n == 1 else np.empty((n, K.N_OUT))
+        out = self._out1 if n == 1 else np.empty((n + RING_LENGTH, K.N_OUT))
         rows = K.process(
             self._prm, self._sf, self._si, self._P, self._M, self._ring,
             t, acc, gyr, mag, out,
@@ -287,7 +306,7 @@ class Navigator:
         return NavTrack.from_rows(self.push_rows(t, acc, gyr, mag), self.counters(), self.info())
 
     def finish_rows(self) -> np.ndarray:
-        out = np.empty((MAX_WINDOW, K.N_OUT))
+        out = np.empty((RING_LENGTH, K.N_OUT))
         rows = K.flush(self._prm, self._sf, self._si, self._P, self._M, self._ring, out)
         return out[:rows].copy()
 
@@ -366,6 +385,8 @@ class Navigator:
         si[K.ISTATE.heading_from_mag] = int(bool(state["heading_from_mag"]))
         si[K.ISTATE.n_first_dt] = K.N_FIRST_DT
         si[K.ISTATE.phase] = 2
+        sf[K.FSTATE.detector_prev_t] = sf[K.FSTATE.prev_t]
+        K.set_stance_hold(self._prm, si, sf[K.FSTATE.nominal_dt])
         self._P[:, :] = np.asarray(state["covariance"], dtype=np.float64)
 
     @property

@@ -8,8 +8,18 @@ sample at a time and a batch fed all at once run exactly the same arithmetic.
 Error state (15): δp (0:3), δv (3:6), δθ (6:9, attitude error in ENU: R_true = (I + [δθ]×) R),
 δb_a (9:12), δb_g (12:15). Continuous model (Solà 2017, §5.3.3 with global angular error):
 δṗ = δv, δv̇ = −[R f]× δθ − R δb_a + w_a, δθ̇ = −R δb_g + w_g, δḃ = w_b.
-The sample on which stance is decided is delayed by `half window` samples, so that the stance
-detector (Skog et al. 2010) sees a window centred on it. Updates at stance: ZUPT (H selects δv),
+Two stages run on each sample in turn. The detector classifies a sample once the half window
+after it has arrived, so that the stance detector (Skog et al. 2010) sees a window centred on it:
+its statistic, the threshold, raw stance (statistic under the threshold) and the length of the
+raw run so far. The filter runs on a sample once `look_ahead` more samples are classified. The
+stance hold (stance_hold): trailing (0), stance once the raw run has lasted min_stance_s, so
+every run loses its first min_stance_s (what keeps the updates off a landing's transient), no
+look-ahead; look-ahead (1), stance when the raw run lasts at least `stance_run` samples
+(min_stance_s at the measured interval) counting the look_ahead = stance_run − 1 samples after
+it, so short runs are refused and the runs kept are kept whole; quiet onset (2), the trailing
+hold, except that a run is stance from its first sample when within the look-ahead its
+statistic falls under stance_release_ratio × the threshold (an onset with no transient).
+Updates at stance: ZUPT (H selects δv),
 zero angular rate (H selects δb_g, residual ω_measured − b_g), and at the end of each stance a
 magnetometer heading update (H selects δθ_z, residual = expected field azimuth − azimuth of R m).
 """
@@ -72,6 +82,8 @@ PARAM = layout(
         ("gap_factor", 1),
         ("min_swing_s", 1),
         ("min_stance_s", 1),
+        ("stance_hold", 1),  # 0 trailing, 1 look-ahead, 2 quiet onset
+        ("stance_release_ratio", 1),  # a statistic under this × the threshold is quiet
         ("mag", 1),
         ("field_ut", 1),  # <= 0: learn from the alignment
         ("inclination_rad", 1),
@@ -110,6 +122,7 @@ FSTATE = layout(
         ("prev_t", 1),
         ("swing_s", 1),
         ("quiet_s", 1),
+        ("detector_prev_t", 1),  # time of the last sample the detector classified
         ("path_m", 1),
         ("last_raw", 6),
         ("last_raw_t", 1),
@@ -144,9 +157,23 @@ ISTATE = layout(
         ("non_finite", 1),
         ("half_window", 1),  # -1 until the sample interval is known
         ("n_first_dt", 1),
+        ("classified", 1),  # samples whose detector statistic and raw stance are known
+        ("stance_run", 1),  # raw-stance samples a run needs to be stance; -1 until known
+        ("look_ahead", 1),  # samples a stance decision waits for beyond the window
+        ("run_n", 1),  # raw-stance samples in the run ending at the last classified sample
+        ("released", 1),  # the trailing hold has let the current run be stance
     ),
 )
-RING = layout("Ring", (("t", 1), ("acc", 3), ("gyr", 3), ("mag", 3), ("mag_ok", 1)))
+RING = layout(
+    "Ring",
+    (
+        ("t", 1), ("acc", 3), ("gyr", 3), ("mag", 3), ("mag_ok", 1),
+        ("statistic", 1), ("raw", 1), ("quiet", 1), ("run_n", 1), ("released", 1),  # detector
+    ),
+)  # fmt: skip
+MAX_LOOK_AHEAD = 32
+"""Most samples a stance decision waits for beyond the detector window (the ring holds the
+window and them)."""
 # One row per completed sample; the names are NavTrack's fields.
 OUT = layout(
     "Output",
@@ -198,7 +225,27 @@ def reset(prm: Array, sf: Array, si: Array, P: Array) -> None:
     sf[FSTATE.last_t] = -np.inf
     sf[FSTATE.prev_t] = -np.inf
     sf[FSTATE.threshold] = prm[PARAM.threshold]
+    sf[FSTATE.detector_prev_t] = -np.inf
     si[ISTATE.half_window] = int(prm[PARAM.half_window])
+    si[ISTATE.look_ahead] = -1
+    if prm[PARAM.stance_hold] == 0.0 or prm[PARAM.min_stance_s] <= 0.0:
+        set_stance_hold(prm, si, 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def set_stance_hold(prm: Array, si: Array, dt: float) -> None:
+    """The look-ahead hold in samples at sample interval dt (s; <= 0: unknown, no hold):
+    stance_run = round(min_stance_s / dt) within [1, MAX_LOOK_AHEAD + 1] raw-stance samples, and
+    the look-ahead, stance_run − 1 samples. The trailing hold and min_stance_s = 0 need none."""
+    if prm[PARAM.stance_hold] == 0.0 or prm[PARAM.min_stance_s] <= 0.0:
+        si[ISTATE.stance_run] = 0
+        si[ISTATE.look_ahead] = 0
+        return
+    n = 1
+    if dt > 0.0:
+        n = max(1, min(int(round(prm[PARAM.min_stance_s] / dt)), MAX_LOOK_AHEAD + 1))
+    si[ISTATE.stance_run] = n
+    si[ISTATE.look_ahead] = n - 1
 
 
 @njit(cache=True, error_model="numpy")
@@ -558,18 +605,13 @@ def _write_output(sf, si, P, out, row, t, stance, heading_update, statistic):
 
 
 @njit(cache=True, error_model="numpy")
-def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
-    """Run the filter on one (delayed) sample whose detector statistic is known."""
+def _navigate_sample(prm, sf, si, P, M, sample, statistic, raw_stance, stance, out, row):
+    """Run the filter on one (delayed) sample whose raw stance and stance are decided."""
     t = sample[RING.t]
     dt = t - sf[FSTATE.prev_t] if si[ISTATE.phase] > 0 else 0.0
     if dt > prm[PARAM.max_dt_s]:
         dt = prm[PARAM.max_dt_s]
     sf[FSTATE.prev_t] = t
-    if prm[PARAM.auto_threshold] > 0.0:
-        sf[FSTATE.threshold] = _auto_threshold(prm, sf, statistic, dt)
-    raw_stance = statistic < sf[FSTATE.threshold]
-    sf[FSTATE.quiet_s] = sf[FSTATE.quiet_s] + dt if raw_stance else 0.0
-    stance = raw_stance and sf[FSTATE.quiet_s] >= prm[PARAM.min_stance_s]
     mag_ok = sample[RING.mag_ok] > 0.0
     heading_update = 0.0
     prev_stance = si[ISTATE.prev_stance] == 1
@@ -658,19 +700,91 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row):
 
 
 @njit(cache=True, error_model="numpy")
-def _complete(prm, sf, si, P, M, ring, W, last_available, out, row):
-    """Detector statistic for the next unprocessed sample and the filter step on it."""
+def _classify(prm, sf, si, ring, W, last_available):
+    """Detector stage on the next unclassified sample: statistic over its window (samples up to
+    last_available), threshold, raw stance and its run, kept in its ring row."""
     h = si[ISTATE.half_window]
-    c = si[ISTATE.processed]
-    first = max(c - h, si[ISTATE.pushed] - W, 0)
-    last = min(c + h, last_available)
+    j = si[ISTATE.classified]
+    first = max(j - h, si[ISTATE.pushed] - W, 0)
+    last = min(j + h, last_available)
     statistic = _window_statistic(prm, ring, first, last, W)
+    r = j % W
+    t = ring[r, RING.t]
+    previous = sf[FSTATE.detector_prev_t]
+    dt = t - previous if math.isfinite(previous) else 0.0
+    if dt > prm[PARAM.max_dt_s]:
+        dt = prm[PARAM.max_dt_s]
+    sf[FSTATE.detector_prev_t] = t
+    if prm[PARAM.auto_threshold] > 0.0:
+        sf[FSTATE.threshold] = _auto_threshold(prm, sf, statistic, dt)
+    raw = statistic < sf[FSTATE.threshold]
+    sf[FSTATE.quiet_s] = sf[FSTATE.quiet_s] + dt if raw else 0.0
+    si[ISTATE.run_n] = si[ISTATE.run_n] + 1 if raw else 0
+    quiet = statistic < prm[PARAM.stance_release_ratio] * sf[FSTATE.threshold]
+    release = sf[FSTATE.quiet_s] >= prm[PARAM.min_stance_s] or (
+        quiet and prm[PARAM.stance_hold] == 2.0
+    )
+    si[ISTATE.released] = 1 if raw and (si[ISTATE.released] == 1 or release) else 0
+    ring[r, RING.statistic] = statistic
+    ring[r, RING.raw] = 1.0 if raw else 0.0
+    ring[r, RING.quiet] = 1.0 if quiet else 0.0
+    ring[r, RING.run_n] = si[ISTATE.run_n]
+    ring[r, RING.released] = si[ISTATE.released]
+    si[ISTATE.classified] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def _decide_stance(prm, si, ring, W, c):
+    """Stance of classified sample c under the hold, from the raw stance of the samples after it
+    that are classified (up to look_ahead of them)."""
+    r = c % W
+    if ring[r, RING.raw] <= 0.0:
+        return False
+    hold = prm[PARAM.stance_hold]
+    if hold != 1.0 and ring[r, RING.released] > 0.0:
+        return True
+    end = c
+    stop = min(c + si[ISTATE.look_ahead], si[ISTATE.classified] - 1)
+    while end < stop and ring[(end + 1) % W, RING.raw] > 0.0:
+        end += 1
+        if hold == 2.0 and ring[end % W, RING.quiet] > 0.0:
+            return True
+    return hold == 1.0 and ring[end % W, RING.run_n] >= si[ISTATE.stance_run]
+
+
+@njit(cache=True, error_model="numpy")
+def _advance(prm, sf, si, P, M, ring, W, out, row):
+    """Filter stage on the next classified sample."""
+    c = si[ISTATE.processed]
     sample = M[M_VECTORS][V_SAMPLE]
     r = c % W
     for i in range(N_RING):
         sample[i] = ring[r, i]
-    _navigate_sample(prm, sf, si, P, M, sample, statistic, out, row)
+    stance = _decide_stance(prm, si, ring, W, c)
+    raw = sample[RING.raw] > 0.0
+    _navigate_sample(prm, sf, si, P, M, sample, sample[RING.statistic], raw, stance, out, row)
     si[ISTATE.processed] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def _drain(prm, sf, si, P, M, ring, W, out, rows, final):
+    """Classify the samples whose window is complete and run the filter on those whose look-ahead
+    is (every one when final); returns the rows written so far."""
+    h = si[ISTATE.half_window]
+    ahead = si[ISTATE.look_ahead]
+    if h < 0 or ahead < 0:
+        return rows
+    last_available = si[ISTATE.pushed] - 1
+    while si[ISTATE.classified] < si[ISTATE.pushed] and (
+        final or si[ISTATE.classified] + h <= last_available
+    ):
+        _classify(prm, sf, si, ring, W, last_available)
+    while si[ISTATE.processed] < si[ISTATE.classified] and (
+        final or si[ISTATE.processed] + ahead < si[ISTATE.classified]
+    ):
+        _advance(prm, sf, si, P, M, ring, W, out, rows)
+        rows += 1
+    return rows
 
 
 @njit(cache=True, error_model="numpy")
@@ -680,8 +794,9 @@ def process(
 ) -> int:  # fmt: skip
     """Consume samples t (n,), acc (n,3) m/s², gyr (n,3) rad/s, mag (n,3) (NaN rows: none).
 
-    Writes one row of `out` per sample completed (each is delayed by the half window) and returns
-    the number of rows written; out must have at least n rows.
+    Writes one row of `out` per sample completed (each is delayed by the half window and the
+    look-ahead) and returns the number of rows written; out must have at least n + W rows (W the
+    ring's length, at least 2 max_half_window + MAX_LOOK_AHEAD + 1).
     """
     W = ring.shape[0]
     rows = 0
@@ -727,6 +842,8 @@ def process(
                     if si[ISTATE.n_first_dt] == N_FIRST_DT:
                         median = np.median(sf[FSTATE.first_dt : FSTATE.first_dt + N_FIRST_DT])
                         sf[FSTATE.nominal_dt] = median
+                        if si[ISTATE.look_ahead] < 0:
+                            set_stance_hold(prm, si, median)
                         if si[ISTATE.half_window] < 0:
                             h = int(round(0.5 * prm[PARAM.window_s] / median))
                             si[ISTATE.half_window] = max(0, min(h, int(prm[PARAM.max_half_window])))
@@ -747,25 +864,23 @@ def process(
         if not ok:
             si[ISTATE.mag_invalid] += 1
         si[ISTATE.pushed] += 1
-        if si[ISTATE.half_window] < 0 and si[ISTATE.pushed] - si[ISTATE.processed] > W // 2:
+        waiting = si[ISTATE.pushed] - si[ISTATE.processed] > int(prm[PARAM.max_half_window])
+        if waiting and si[ISTATE.half_window] < 0:
             si[ISTATE.half_window] = int(prm[PARAM.max_half_window]) // 2
-        h = si[ISTATE.half_window]
-        if h >= 0 and si[ISTATE.pushed] - 1 >= si[ISTATE.processed] + h:
-            _complete(prm, sf, si, P, M, ring, W, si[ISTATE.pushed] - 1, out, rows)
-            rows += 1
+        if waiting and si[ISTATE.look_ahead] < 0:
+            set_stance_hold(prm, si, sf[FSTATE.nominal_dt])
+        rows = _drain(prm, sf, si, P, M, ring, W, out, rows, False)
     return rows
 
 
 @njit(cache=True, error_model="numpy")
 def flush(prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array, out: Array) -> int:
-    """Complete the samples still waiting for their window (end of data); returns rows written."""
-    W = ring.shape[0]
-    rows = 0
+    """Complete the samples still waiting for their window or look-ahead (end of data); returns
+    rows written (at most W)."""
     if si[ISTATE.half_window] < 0:
         si[ISTATE.half_window] = min(
             int(prm[PARAM.max_half_window]), max(si[ISTATE.pushed] - 1, 0) // 2
         )
-    while si[ISTATE.processed] < si[ISTATE.pushed]:
-        _complete(prm, sf, si, P, M, ring, W, si[ISTATE.pushed] - 1, out, rows)
-        rows += 1
-    return rows
+    if si[ISTATE.look_ahead] < 0:
+        set_stance_hold(prm, si, sf[FSTATE.nominal_dt])
+    return _drain(prm, sf, si, P, M, ring, ring.shape[0], out, 0, True)

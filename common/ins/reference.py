@@ -2,8 +2,9 @@
 
 Same equations and defaults as the compiled kernel (common.ins.kernel) for clean input (strictly
 increasing time, no magnetometer): SHOE detector on a centred window, gait-adaptive threshold,
-alignment at rest, strapdown, F P Fᵀ + Q with dense 15×15 matrices, ZUPT (and ZARU). It is the
-baseline the benchmark compares against and a cross-check of the kernel in the tests.
+the stance hold (trailing, look-ahead or quiet onset), alignment at rest, strapdown, F P Fᵀ + Q
+with dense 15×15 matrices, ZUPT (and ZARU). It is the baseline the benchmark compares against and
+a cross-check of the kernel in the tests.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import math
 import numpy as np
 
 from common.ins.filter import NavParams
+from common.ins.kernel import MAX_LOOK_AHEAD
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -79,7 +81,17 @@ class ReferenceNavigator:
         self.g = prm[0]
         h = self.p.window // 2 if self.p.window else int(round(0.5 * self.p.window_s * rate_hz))
         self.h = h
+        self.run_needed, self.ahead = 0, 0
+        if self.p.stance_hold != "trailing" and self.p.min_stance_s > 0:
+            run = round(self.p.min_stance_s / (1.0 / rate_hz))
+            self.run_needed = max(1, min(run, MAX_LOOK_AHEAD + 1))
+            self.ahead = self.run_needed - 1
         self.buffer: list[np.ndarray] = []
+        self.labels: dict[int, tuple[bool, bool, int, bool]] = {}  # quiet, raw, run, released
+        self.classified = 0
+        self.run_n = 0
+        self.released = False
+        self.detector_prev_t = -np.inf
         self.phase = 0
         self.align_acc = np.zeros(3)
         self.align_n = 0
@@ -109,14 +121,18 @@ class ReferenceNavigator:
 
     def step(self, t: float, acc: np.ndarray, gyr: np.ndarray) -> np.ndarray | None:
         self.buffer.append(np.concatenate([[t], acc, gyr]))
-        if self._pushed - 1 < self.processed + self.h:
-            return None
-        return self._complete()
+        while self.classified + self.h <= self._pushed - 1:
+            self._classify()
+        if self.processed + self.ahead < self.classified:
+            return self._advance()
+        return None
 
     def finish(self) -> list:
+        while self.classified < self._pushed:
+            self._classify()
         out = []
         while self.processed < self._pushed:
-            out.append(self._complete())
+            out.append(self._advance())
         return out
 
     @property
@@ -125,25 +141,16 @@ class ReferenceNavigator:
 
     _base = 0
 
-    def _complete(self):
-        c = self.processed
-        first = max(c - self.h, 0)
-        last = min(c + self.h, self._pushed - 1)
-        window = np.array(self.buffer[first - self._base : last - self._base + 1])
-        sample = self.buffer[c - self._base]
-        statistic = self._statistic(window)
-        self.processed += 1
-        drop = max(0, self.processed - self.h - self._base)
-        if drop:
-            del self.buffer[:drop]
-            self._base += drop
-        return self._navigate(sample, statistic)
-
-    def _navigate(self, sample: np.ndarray, statistic: float):
+    def _classify(self) -> None:
         p = self.p
-        t, acc, gyr = sample[0], sample[1:4], sample[4:7]
-        dt = min(t - self.prev_t, p.max_dt_s) if self.phase > 0 else 0.0
-        self.prev_t = t
+        j = self.classified
+        first = max(j - self.h, 0)
+        last = min(j + self.h, self._pushed - 1)
+        window = np.array(self.buffer[first - self._base : last - self._base + 1])
+        statistic = self._statistic(window)
+        t = self.buffer[j - self._base][0]
+        dt = min(t - self.detector_prev_t, p.max_dt_s) if j > 0 else 0.0
+        self.detector_prev_t = t
         if p.auto_threshold:
             self.floor = (
                 statistic if self.floor <= 0 else self.floor * math.exp(dt / p.auto_memory_s)
@@ -160,9 +167,46 @@ class ReferenceNavigator:
                 peak = max(self.peak, self.floor)
                 level = self.floor ** (1 - p.auto_alpha) * peak**p.auto_alpha
             self.threshold = min(max(p.auto_factor * level, p.threshold), p.auto_max)
-        raw_stance = statistic < self.threshold
-        self.quiet_s = self.quiet_s + dt if raw_stance else 0.0
-        stance = raw_stance and self.quiet_s >= p.min_stance_s
+        raw = statistic < self.threshold
+        self.quiet_s = self.quiet_s + dt if raw else 0.0
+        self.run_n = self.run_n + 1 if raw else 0
+        quiet = statistic < p.stance_release_ratio * self.threshold
+        release = self.quiet_s >= p.min_stance_s or (quiet and p.stance_hold == "quiet_onset")
+        self.released = raw and (self.released or release)
+        self.labels[j] = (quiet, raw, self.run_n, self.released)
+        self.classified += 1
+
+    def _stance(self, c: int) -> bool:
+        _, raw, _, released = self.labels[c]
+        hold = self.p.stance_hold
+        if not raw:
+            return False
+        if hold != "look_ahead" and released:
+            return True
+        end = c
+        while end < min(c + self.ahead, self.classified - 1) and self.labels[end + 1][1]:
+            end += 1
+            if hold == "quiet_onset" and self.labels[end][0]:
+                return True
+        return hold == "look_ahead" and self.labels[end][2] >= self.run_needed
+
+    def _advance(self):
+        c = self.processed
+        sample = self.buffer[c - self._base]
+        raw, stance = self.labels[c][1], self._stance(c)
+        del self.labels[c]
+        self.processed += 1
+        drop = max(0, min(self.processed, self.classified - self.h) - self._base)
+        if drop:
+            del self.buffer[:drop]
+            self._base += drop
+        return self._navigate(sample, raw, stance)
+
+    def _navigate(self, sample: np.ndarray, raw_stance: bool, stance: bool):
+        p = self.p
+        t, acc, gyr = sample[0], sample[1:4], sample[4:7]
+        dt = min(t - self.prev_t, p.max_dt_s) if self.phase > 0 else 0.0
+        self.prev_t = t
         if self.phase == 0:
             self.phase = 1
             self.align_t0 = t

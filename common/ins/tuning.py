@@ -24,16 +24,24 @@ import numpy as np
 from common.ins.evaluation import track_errors
 from common.ins.filter import NavParams, navigate
 
+STANCE_HOLD_CANDIDATES = (
+    {"stance_hold": "quiet_onset"},
+    {"stance_hold": "trailing"},
+    {"stance_hold": "look_ahead"},
+    {"min_stance_s": 0.0},
+)
+"""The stance holds searched (min_stance_s = 0.03 s but for the last, none)."""
 CANDIDATE_AXES = {
     "auto_alpha": (0.5, 0.6),
     "auto_factor": (0.125, 0.15),
     "auto_memory_s": (0.15, 0.2),
     "auto_peak_memory_s": (0.35, 0.5),
-    "window_s": (0.025, 0.03),
+    "window_s": (0.025, 0.028),
     "zupt_std_m_s": (0.007, 0.01),
+    "stance hold": STANCE_HOLD_CANDIDATES,
 }
-"""The NavParams fields searched and their values; every other field keeps its default (the
-filter's noise densities are the sensor's, the stance hold min_stance_s = 0.03 s)."""
+"""The NavParams fields searched and their values (an axis of dicts: NavParams changes of their
+own); every other field keeps its default (the filter's noise densities are the sensor's)."""
 GUARD_TOLERANCE = 0.05
 """How much worse than the best held-in mean ARMSE (fraction) a candidate may be and still be
 preferred for keeping the closed loops within their limits."""
@@ -44,7 +52,8 @@ EARLIER_DEFAULTS = {
     },
     "first cross-validated defaults (no loop guard)": {
         "threshold": 1e4, "auto_factor": 0.125, "auto_memory_s": 0.2, "auto_alpha": 0.6,
-        "auto_peak_memory_s": 0.35, "min_stance_s": 0.03, "window_s": 0.025, "zupt_std_m_s": 0.007,
+        "auto_peak_memory_s": 0.35, "min_stance_s": 0.03, "stance_hold": "trailing",
+        "window_s": 0.025, "zupt_std_m_s": 0.007,
     },
 }  # fmt: skip
 """The default sets shipped before, as NavParams changes (the loop limits: their lesser ends)."""
@@ -106,9 +115,14 @@ class Fold:
 
 
 def candidates(axes: dict[str, tuple] = CANDIDATE_AXES) -> list[dict]:
-    """Every combination of the axes' values, as NavParams changes."""
-    names = list(axes)
-    return [dict(zip(names, values, strict=True)) for values in itertools.product(*axes.values())]
+    """Every combination of the axes' values, as NavParams changes (a dict value adds its own)."""
+    out = []
+    for values in itertools.product(*axes.values()):
+        change: dict = {}
+        for name, value in zip(axes, values, strict=True):
+            change.update(value if isinstance(value, dict) else {name: value})
+        out.append(change)
+    return out
 
 
 def score_walk(walk: Walk, params: NavParams) -> dict:
