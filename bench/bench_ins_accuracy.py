@@ -9,9 +9,11 @@ service compute) and, offline, with RTS smoothing over the same filter (common.i
 beside it the same choice without the loop guard. Printed per walk: the held-out ARMSE and end
 error beside `pyshoe_optimal_armse_m` (PyShoe's best detector and threshold, tuned on that very
 walk), then the medians against the targets. Alternatives in the same run, each over all walks:
-the shipped defaults (the same choice made on all days), the earlier defaults, a fixed SHOE
-threshold. Closed loops and a simulated 200 m walk (seed 1, and the mean over seeds 1-8) with the
-shipped and the earlier defaults. `--quick` scores the default and alternative sets only.
+the shipped defaults (the same choice made on all days), the earlier defaults (the second of them,
+with the trailing stance hold, is not among the loop limits), a fixed SHOE threshold. Closed loops
+and a simulated 200 m walk (seed 1, and the mean over seeds 1-8) with the shipped and the earlier
+defaults; where the shipped stance hold and the trailing one differ on the real recordings.
+`--quick` scores the default and alternative sets only.
 """
 
 from __future__ import annotations
@@ -104,6 +106,30 @@ def candidate_table(changes, scores, loop_scores, excess, loops) -> None:
         print(f"| {i} | {text} | {objective(armse):.4f} | {np.median(armse):.4f} | "
               f"{armse.max():.3f} | {ends} | {excess[i]:.3f} | "
               f"{sim[0]:.3f} / {sim[1]:.3f} |")  # fmt: skip
+
+
+def onsets(stance: np.ndarray) -> int:
+    return int(np.count_nonzero(stance[1:] & ~stance[:-1]))
+
+
+def hold_against_trailing(recordings) -> None:
+    """Where the shipped hold and the trailing hold differ, with the shipped detector: stances
+    started before the trailing hold's 30 ms (of all the stances) and stance samples that differ,
+    per recording and in all."""
+    shipped = NavParams()
+    trailing = shipped.with_(stance_hold="trailing")
+    print(f"\n== stance hold {shipped.stance_hold!r} against 'trailing', same detector: stances "
+          "started early / stances, stance samples that differ / stance samples")  # fmt: skip
+    early = total = differ = samples = 0
+    for name, t, acc, gyr in recordings:
+        held = navigate(t, acc, gyr, None, shipped).stance
+        trailed = navigate(t, acc, gyr, None, trailing).stance
+        counts = onsets(held & ~trailed), onsets(held), np.count_nonzero(held != trailed)
+        early, total, differ = early + counts[0], total + counts[1], differ + counts[2]
+        samples += np.count_nonzero(held)
+        if counts[2]:
+            print(f"{name}: {counts[0]} / {counts[1]}, {counts[2]} / {np.count_nonzero(held)}")
+    print(f"all: {early} / {total} stances, {differ} / {samples} stance samples")
 
 
 def medians(armse: np.ndarray, ends: np.ndarray, reference: np.ndarray) -> str:
@@ -225,6 +251,7 @@ def main() -> int:
         + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in seeds.values())
         + " | |"
     )
+    hold_against_trailing([(r.name, r.t, r.acc, r.gyr) for r in (*loops, *walks)])
     return 0 if all(math.isfinite(v) for v in sims["shipped defaults"]) else 1
 
 

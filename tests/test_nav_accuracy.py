@@ -3,8 +3,9 @@
 The leave-one-day-out choice that bench/bench_ins_accuracy.py prints: the candidates of
 common.ins.tuning are chosen on the walks of the other days only, guarded by the closed loops
 (no candidate that ends a loop further from its start than the earlier defaults, unless none is
-within tolerance), and scored on the held-out day; one fold in full (2018-02-22, the IMU mounted
-z up at rest, unlike every other day), then the targets over every fold.
+within tolerance; the candidates include four stance holds), and scored on the held-out day; one
+fold in full (2018-02-22, the IMU mounted z up at rest, unlike every other day), then the targets
+over every fold.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def test_held_out_z_up_day_stays_within_the_limit(walks, scores, excess):
     changes = candidates()
     index = choose(scores[:, :, 0], train, excess)
     assert excess[index] <= 1.0  # no loop ends further from its start than before
+    assert changes[index]["stance_hold"] in ("quiet_onset", "trailing")  # the landing held off
     chosen = NavParams().with_(**changes[index])
     for i in test:
         figures = score_walk(walks[i], chosen)

@@ -99,3 +99,26 @@ def test_magnetometer_arriving_late_sets_the_heading():
     assert abs(err[100]) > 50.0
     late = (rows.t > 20.0) & rows.stance
     assert np.all(np.abs(err[late]) < 2.0)
+
+
+def test_a_stance_with_no_landing_transient_is_not_held(walk):
+    """The simulated foot has no heel strike: its statistic falls far under the threshold within
+    a sample of landing, so the quiet-onset hold keeps every stance sample the detector finds,
+    where the trailing hold drops the first 30 ms of each stance; both refuse no stance."""
+    trajectory, imu = walk
+    data = simulate(trajectory, imu, MagnetometerModel(noise_ut=0.3, **FIELD), seed=2)
+    found = {
+        hold: navigate(data.t, data.acc, data.gyr, None, NavParams(**change)).stance
+        for hold, change in {
+            "none": {"min_stance_s": 0.0},
+            "quiet_onset": {"stance_hold": "quiet_onset"},
+            "trailing": {"stance_hold": "trailing"},
+        }.items()
+    }
+    assert np.array_equal(found["quiet_onset"], found["none"])
+    onsets = np.count_nonzero(found["none"][1:] & ~found["none"][:-1])
+    assert onsets >= 150  # 200 m of steps
+    dropped = np.count_nonzero(found["none"] & ~found["trailing"])
+    assert dropped >= 2 * onsets  # 30 ms at 100 Hz: the first two or three samples of each
+    assert not np.any(found["trailing"] & ~found["none"])
+    assert np.count_nonzero(found["trailing"][1:] & ~found["trailing"][:-1]) == onsets

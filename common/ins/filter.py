@@ -62,12 +62,15 @@ class NavParams:
     auto_threshold the gait-adaptive one, auto_factor × floor^(1−auto_alpha) × peak^auto_alpha
     between the quietest statistic of the last stance (floor, memory auto_memory_s) and the
     liveliest of the last swing (peak, memory auto_peak_memory_s), never below `threshold` nor
-    above auto_max. The stance hold refuses stances shorter than min_stance_s: "look_ahead" (the
-    default) decides each sample once the min_stance_s of samples after it are classified, so a
-    run of at least round(min_stance_s × rate) raw-stance samples is stance from its first sample
-    to its last (the filter's output comes that much later; the live causal pose does not wait,
-    common.ins.causal); "trailing" starts stance once the run has lasted min_stance_s, dropping
-    its first samples, with no wait. The detector
+    above auto_max. The stance hold (common.ins.kernel) refuses stances shorter than
+    min_stance_s: "trailing" starts stance once the raw run has lasted min_stance_s, so the first
+    min_stance_s of every stance (a landing's transient) gets no update; "look_ahead" makes a run
+    of at least round(min_stance_s × rate) raw-stance samples stance from its first sample to
+    its last; "quiet_onset" (the default) holds as "trailing" does unless, within the
+    min_stance_s after a sample, the statistic falls under stance_release_ratio × the threshold
+    (no transient), and then the stance starts at once. The last two decide a sample once the
+    min_stance_s of samples after it are classified, so the filter's output comes that much
+    (less a sample) later; the live causal pose does not wait (common.ins.causal). The detector
     defaults and zupt_std_m_s were chosen by leave-one-day-out cross-validation over 25 VICON
     walks, guarded by three closed loops (common.ins.tuning, bench/bench_ins_accuracy.py); they
     serve files and the live service alike.

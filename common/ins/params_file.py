@@ -19,7 +19,7 @@ SECTIONS = {
     "detector": (
         "detector", "window", "window_s", "threshold", "detector_acc_std", "detector_gyro_std",
         "auto_threshold", "auto_factor", "auto_memory_s", "auto_max", "auto_alpha",
-        "auto_peak_memory_s", "min_swing_s", "min_stance_s", "stance_hold",
+        "auto_peak_memory_s", "min_swing_s", "min_stance_s", "stance_hold", "stance_release_ratio",
     ),
     "magnetometer": (
         "mag", "field_ut", "inclination_deg", "declination_deg", "mag_heading_std_rad",

@@ -29,8 +29,11 @@ FILTER_EPILOG = """\
 the filter and its defaults (one set for files and for `navigate serve`, never tuned per file):
   a 15-state error-state Kalman filter (position, velocity, attitude, accelerometer and gyroscope
   biases) with zero-velocity updates at stance (0.007 m/s); stance from the SHOE statistic over
-  30 ms against a gait-adaptive threshold, 0.15 x floor^0.5 x peak^0.5 between the last stance's
-  level (memory 0.15 s) and the last swing's (0.5 s), held for 30 ms (NavParams in
+  28 ms against a gait-adaptive threshold, 0.15 x floor^0.5 x peak^0.5 between the last stance's
+  level (memory 0.15 s) and the last swing's (0.5 s); the first 30 ms of each stance are held
+  off (the landing), unless within them the statistic falls under 0.05 x the threshold, which
+  makes the stance start at once (stance_hold "quiet_onset"; the filter's stance-corrected
+  output comes 30 ms less a sample after the detector's, the live pose at once; NavParams in
   common/ins/filter.py). The defaults were chosen by leave-one-day-out cross-validation over the
   25 PyShoe VICON walks, preferring among the candidates within 5 % of the best those that keep
   the OpenShoe and NGIMU closed loops no worse than before (common/ins/tuning.py); the held-out
