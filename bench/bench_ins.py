@@ -105,4 +105,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from services.navigation.kernel_cache import drop_stale_cache
+
+    drop_stale_cache()
     main()

@@ -73,4 +73,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    from services.navigation.kernel_cache import drop_stale_cache
+
+    drop_stale_cache()
     sys.exit(main())

@@ -160,6 +160,13 @@ class RunningEmulator:
 _FIGURES: list[tuple[str, str]] = []
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """A kernel cache filled from other sources than these goes before any test runs it."""
+    from services.navigation.kernel_cache import drop_stale_cache
+
+    drop_stale_cache()
+
+
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     """Keep what passing tests marked ``figures`` printed (their measured figures)."""
     if report.when == "call" and report.passed and "figures" in report.keywords:
