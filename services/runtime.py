@@ -9,6 +9,7 @@ cleanly on SIGINT and SIGTERM: subscriptions closed, closers run (files flushed)
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -218,6 +219,15 @@ class Service:
         )
 
     # lifecycle ----------------------------------------------------------------------------
+    def settle_heap(self) -> None:
+        """Leave what the process made so far (modules, the compiled kernel, caches) out of the
+        garbage collector's passes (``gc.freeze``): a full pass over them took 20 to 47 ms, a
+        pause of every stream the process serves. Called once the service is set up, and again
+        by a service that loads more (navigation, once its kernel is ready)."""
+        gc.collect()
+        gc.freeze()
+        self.log.info("heap_settled frozen_objects=%d", gc.get_freeze_count())
+
     def start(self) -> Service:
         """Open the session, declare liveliness and status, install logging and signals."""
         root = logging.getLogger()
@@ -242,6 +252,7 @@ class Service:
         )
         self._ticker = threading.Thread(target=self._tick, name="periodic", daemon=True)
         self._ticker.start()
+        self.settle_heap()
         self.log.info("started host=%s pid=%d namespace=%s", self.host, os.getpid(), self.namespace)
         return self
 

@@ -510,6 +510,7 @@ class NavigationService:
                     self.service.reject(key, exc)
             self._navigate_pending()
             self.ready.set()
+        self.service.settle_heap()
         self.service.log.info(
             "ready kernel_s=%.1f navigated_early_blocks=%d", time.monotonic() - started, len(early)
         )
