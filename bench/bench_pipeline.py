@@ -298,6 +298,20 @@ def kernel_us_per_sample(fleet: FleetWalk) -> float:
     return (time.process_time() - started) / (n - 1) * 1e6
 
 
+def settled_statuses(session: zenoh.Session, names: dict, quiet_s: float = 1.5) -> dict:
+    """The services' statuses once their counts stopped moving for ``quiet_s`` (a consumer
+    behind the publisher works through its backlog first; at most 30 s)."""
+    deadline = time.monotonic() + 30.0
+    found = statuses(session, names)
+    while time.monotonic() < deadline:
+        time.sleep(quiet_s)
+        again = statuses(session, names)
+        if {k: s.counters for k, s in again.items()} == {k: s.counters for k, s in found.items()}:
+            return again
+        found = again
+    return found
+
+
 def bus_floor(endpoint: str, n: int, rate: float, seconds: float, folder: Path) -> float:
     """CPU (cores) of a process that only takes the fleet's imu off the bus, measured over
     ``seconds`` with nothing else subscribed, before the services start (so that it takes no
@@ -405,8 +419,9 @@ def run_config(
             after = {label: cpu_s(pid) for label, pid in pids.items()}
             window_end = time.time()
             publisher.wait(seconds + 120)
-            time.sleep(1.5)
-            final = statuses(session, names)
+            settle_started = time.monotonic()
+            final = settled_statuses(session, names)
+            result["settle_s"] = time.monotonic() - settle_started
             result["wall_s"] = time.monotonic() - started
     finally:
         for label in reversed(list(procs)):
@@ -473,8 +488,8 @@ def print_result(r: dict) -> None:
     print(f"N={r['n']:>3} K={r['k']}  pose latency p50 {p50:6.2f} ms  p99 {p99:7.2f} ms  "
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
-    print(f"          lost: {lost}; mag samples paired {r['mag_paired']} of "
-          f"{r['imu_sent'] // 4} sent")  # fmt: skip
+    print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
+          f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent")  # fmt: skip
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())
     print(f"          CPU (% of a core): {cpu}")
     navs = [v for label, v in r["cpu"].items() if label.startswith("navigation")]
