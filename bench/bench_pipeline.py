@@ -108,7 +108,7 @@ def publisher_main(args: argparse.Namespace) -> int:
     fleet = FleetWalk(args.n, args.seconds + WARMUP_S + 1.0, args.rate)
     with zenoh.open(bus.make_config(connect=[args.endpoint])) as session:
         time.sleep(0.5)
-        sent = publish_fleet(session, fleet, "magstep")
+        sent = publish_fleet(session, fleet, "magstep", block=args.block)
     np.save(args.sent, sent)
     return 0
 
@@ -312,7 +312,9 @@ def settled_statuses(session: zenoh.Session, names: dict, quiet_s: float = 1.5) 
     return found
 
 
-def bus_floor(endpoint: str, n: int, rate: float, seconds: float, folder: Path) -> float:
+def bus_floor(
+    endpoint: str, n: int, rate: float, seconds: float, folder: Path, block: int = 1
+) -> float:
     """CPU (cores) of a process that only takes the fleet's imu off the bus, measured over
     ``seconds`` with nothing else subscribed, before the services start (so that it takes no
     CPU from them)."""
@@ -324,7 +326,7 @@ def bus_floor(endpoint: str, n: int, rate: float, seconds: float, folder: Path) 
         time.sleep(1.0)
         publisher = subprocess.Popen(
             [sys.executable, __file__, "--publish", "--endpoint", endpoint, "--n", str(n),
-             "--seconds", str(seconds), "--rate", str(rate),
+             "--seconds", str(seconds), "--rate", str(rate), "--block", str(block),
              "--sent", str(folder / "floor-sent.npy")],
             cwd=ROOT, start_new_session=True,
         )  # fmt: skip
@@ -347,6 +349,7 @@ def run_config(
     profile: bool,
     recorder: bool,
     fits: bool = True,
+    block: int = 1,
 ) -> dict:
     """One (N, K) run; its figures."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -360,7 +363,7 @@ def run_config(
     procs["router"] = magstep("router", "--listen", endpoint, log=folder / "router.log")
     time.sleep(0.5)
     try:
-        floor_cpu = bus_floor(endpoint, n, rate, min(seconds, FLOOR_S), folder)
+        floor_cpu = bus_floor(endpoint, n, rate, min(seconds, FLOOR_S), folder, block)
     except BaseException:
         stop(procs["router"])
         raise
@@ -407,7 +410,8 @@ def run_config(
             sent_file = folder / "sent.npy"
             publisher = subprocess.Popen(
                 [sys.executable, __file__, "--publish", "--endpoint", endpoint, "--n", str(n),
-                 "--seconds", str(seconds), "--rate", str(rate), "--sent", str(sent_file)],
+                 "--seconds", str(seconds), "--rate", str(rate), "--block", str(block),
+                 "--sent", str(sent_file)],
                 cwd=ROOT, start_new_session=True,
             )  # fmt: skip
             started = time.monotonic()
@@ -533,6 +537,10 @@ def main() -> int:
     parser.add_argument("--instances", default="1,2", help="numbers of navigation instances")
     parser.add_argument("--seconds", type=float, default=8.0, help="measured window per run")
     parser.add_argument("--rate", type=float, default=400.0, help="imu rate per device, Hz")
+    parser.add_argument(
+        "--block", type=int, default=1,
+        help="imu samples per message (acquisition's --block; default 1, as it sends)",
+    )  # fmt: skip
     parser.add_argument("--profile-devices", type=int, default=25, help="0: no profile run")
     parser.add_argument("--handlers-only", action="store_true", help="only the in-process profile")
     parser.add_argument(
@@ -580,12 +588,16 @@ def main() -> int:
     if args.handlers_only:
         return 0
     results = []
+    if args.block > 1:
+        print(f"imu in blocks of {args.block} samples, each put when its last sample is due "
+              f"(its first waits {1e3 * (args.block - 1) / args.rate:.1f} ms more)")  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="magstep-bench-pipeline-") as tmp:
         for k in instances:
             for n in counts:
                 result = run_config(
-                    n, k, args.seconds, args.rate, Path(tmp) / f"n{n}k{k}", False, args.recorder
-                )
+                    n, k, args.seconds, args.rate, Path(tmp) / f"n{n}k{k}", False, args.recorder,
+                    block=args.block,
+                )  # fmt: skip
                 print_result(result)
                 results.append(result)
                 sys.stdout.flush()
@@ -601,8 +613,9 @@ def main() -> int:
         if args.profile_devices:
             folder = Path(tmp) / "profile"
             result = run_config(
-                args.profile_devices, 1, args.seconds, args.rate, folder, True, args.recorder
-            )
+                args.profile_devices, 1, args.seconds, args.rate, folder, True, args.recorder,
+                block=args.block,
+            )  # fmt: skip
             print(f"profile run: N={args.profile_devices} K=1, one instance under a stack sampler")
             print_result(result)
             profile_top(folder, 14)

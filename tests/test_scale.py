@@ -85,3 +85,15 @@ def test_up_refuses_bad_scale_flags_naming_why(args, message):
 def test_acquire_refuses_many_devices_that_are_not_emulated():
     result = run_magstep("acquire", "--device", "serial:///dev/null", "--devices", "3")
     assert result.returncode == 2 and "needs --device emulate" in result.stderr, result.stderr
+
+
+def test_the_fleet_puts_imu_in_blocks_as_acquisition_does_with_its_block_option():
+    from services.acquisition.emulator.fleet import FleetWalk
+
+    fleet = FleetWalk(1, 2.0, 400.0)
+    block = messages.decode(fleet.imu_payload(0, 5, 1.7e9, samples=3), "imu")
+    assert block.counter.tolist() == [3, 4, 5] and block.t_host.tolist() == [1.7e9] * 3
+    assert block.t_device.tolist() == fleet.data[0].t[3:6].tolist()
+    assert block.acc.tolist() == fleet.data[0].acc[3:6].tolist()
+    one = messages.decode(fleet.imu_payload(0, 5, 1.7e9), "imu")
+    assert one.counter.tolist() == [5]

@@ -61,20 +61,22 @@ class FleetWalk:
             self.data.append(data)
         self.samples = min(int(self.duration_s * self.rate_hz), min(len(d.t) for d in self.data))
 
-    def imu_payload(self, device: int, index: int, t_host: float) -> bytes:
-        """The imu message of one sample (msgpack of the wire contract, packed directly)."""
+    def imu_payload(self, device: int, index: int, t_host: float, samples: int = 1) -> bytes:
+        """The imu message of the ``samples`` samples up to ``index`` (msgpack of the wire
+        contract, packed directly), all received at ``t_host``."""
         data = self.data[device]
+        rows = slice(index - samples + 1, index + 1)
         return msgpack.packb(
             {
                 "v": messages.SCHEMA_VERSION,
                 "type": "imu",
                 "device": self.names[device],
-                "t_device": [float(data.t[index])],
-                "counter": [index],
-                "t_host": [t_host],
-                "acc": [data.acc[index].tolist()],
-                "gyr": [data.gyr[index].tolist()],
-                "n": 1,
+                "t_device": data.t[rows].tolist(),
+                "counter": list(range(rows.start, rows.stop)),
+                "t_host": [t_host] * samples,
+                "acc": data.acc[rows].tolist(),
+                "gyr": data.gyr[rows].tolist(),
+                "n": samples,
             }  # fmt: skip
         )
 
@@ -101,11 +103,13 @@ def publish_fleet(
     corrected_mag: bool = False,
     stop: Callable[[], bool] = lambda: False,
     samples: int | None = None,
+    block: int = 1,
 ) -> np.ndarray:
     """Put the fleet's samples on the bus in real time (each tick every device's sample, then
     the magnetometer every ``mag_every``-th), with BLOCK congestion control as acquisition does;
-    returns the send time (Unix s) of each device's imu samples, (devices, samples), NaN for
-    those not sent."""
+    with ``block`` > 1 the imu samples go as blocks of that many, each put when its last sample
+    is due (acquisition's ``--block``). Returns the send time (Unix s) of each device's imu
+    samples, (devices, samples), NaN for those not sent."""
     from common.bus import declare_publisher
 
     count = min(samples or fleet.samples, fleet.samples)
@@ -126,10 +130,12 @@ def publish_fleet(
             if stop():
                 break
             with_mag = index % fleet.mag_every == 0
+            block_done = (index + 1) % block == 0
             for device in range(fleet.devices):
                 now = time.time()
-                imu_pubs[device].put(fleet.imu_payload(device, index, now))
-                sent[device, index] = now
+                if block_done:
+                    imu_pubs[device].put(fleet.imu_payload(device, index, now, block))
+                    sent[device, index - block + 1 : index + 1] = now
                 if with_mag:
                     mag_pubs[device].put(fleet.mag_payload(device, index, now, corrected_mag))
     finally:
