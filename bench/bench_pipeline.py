@@ -299,14 +299,16 @@ def kernel_us_per_sample(fleet: FleetWalk) -> float:
 
 
 def settled_statuses(session: zenoh.Session, names: dict, quiet_s: float = 1.5) -> dict:
-    """The services' statuses once their counts stopped moving for ``quiet_s`` (a consumer
-    behind the publisher works through its backlog first; at most 30 s)."""
-    deadline = time.monotonic() + 30.0
+    """The services' statuses once every one answered and their counts stopped moving for
+    ``quiet_s`` (a consumer behind the publisher works through its backlog first, and a busy one
+    may not answer in time; at most 60 s)."""
+    deadline = time.monotonic() + 60.0
     found = statuses(session, names)
     while time.monotonic() < deadline:
         time.sleep(quiet_s)
         again = statuses(session, names)
-        if {k: s.counters for k, s in again.items()} == {k: s.counters for k, s in found.items()}:
+        counts = {k: s.counters for k, s in again.items()}
+        if len(again) == len(names) and counts == {k: s.counters for k, s in found.items()}:
             return again
         found = again
     return found
