@@ -232,6 +232,9 @@ def test_a_recordings_foxglove_channels_decode_by_their_declared_encodings(
                 )
                 for stream in ("imu", "mag/raw", "mag/corrected", "pose", "calibration")
             }
+            assert wait_until(
+                lambda: all(p.matching_status.matching for p in publishers.values()), 30, 0.05
+            ), "the recorder's subscription did not reach the publishers"
             for i in range(20):
                 for stream, payload in sensor_blocks(5 * i, 5).items():
                     publishers[stream].put(payload)
