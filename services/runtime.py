@@ -144,6 +144,7 @@ class Service:
         self._details: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], None]] = []
         self._subscribers: list[bus.ChannelSubscriber | bus.PolledSubscriber] = []
+        self._signalled = False
         self._declared: list[Any] = []
         self.stopping = threading.Event()
         self.session: zenoh.Session | None = None
@@ -257,11 +258,14 @@ class Service:
         return self
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
+        """The first SIGINT/SIGTERM stops the service; later ones return at once: a handler that
+        interrupted another one inside Event.set, which holds the event's lock, and called it
+        again deadlocked the process (seen with a SIGKILLed `magstep up`'s children)."""
+        if self._signalled:
+            return
+        self._signalled = True
         self.log.info("signal=%s stopping", signal.Signals(signum).name)
-        if not self.stopping.is_set():
-            threading.Thread(
-                target=self._exit_if_stuck, name="shutdown-watchdog", daemon=True
-            ).start()
+        threading.Thread(target=self._exit_if_stuck, name="shutdown-watchdog", daemon=True).start()
         self.stopping.set()
 
     def _exit_if_stuck(self) -> None:
