@@ -246,3 +246,25 @@ def test_a_polled_subscription_keeps_the_newest_and_never_holds_the_publisher():
         assert wait_until(lambda: polled.drain() == 1, 5)
         assert handled[-1] == 2000
         polled.close()
+
+
+def test_a_burst_of_signals_stops_a_service_once(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    log = tmp_path / "calibration.log"
+    service = start_magstep(
+        "calib", "serve", "--store", str(tmp_path / "cal.sqlite"), "--connect", endpoint,
+        log_path=log,
+    )  # fmt: skip
+    try:
+        assert wait_until(lambda: "calibration" in by_service(status_entries(endpoint)), 60)
+        for _ in range(50):
+            os.kill(service.pid, signal.SIGTERM)
+            os.kill(service.pid, signal.SIGINT)
+        assert service.wait(30) == 0
+    finally:
+        stop_process(service)
+        stop_process(router)
+    text = log.read_text()
+    assert text.count("stopping") == 1, text[-2000:]
+    assert "stopped counters=" in text
