@@ -10,7 +10,6 @@ A refusal raises :class:`LimitExceeded` with a short ``reason`` for counting and
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -113,18 +112,6 @@ def check_message(message: messages.Message, limits: Limits = DEFAULT_LIMITS) ->
             largest = max(map(abs, values.ravel().tolist()))
         else:
             largest = float(np.max(np.abs(values)))
-        if largest > bound:
-            raise _out_of_range(name, bound, largest)
-
-
-def check_sample(fields: dict[str, Any]) -> None:
-    """check_message for one sample as ``messages.decode_sample`` gives it (a block of one
-    sample: only the ``PHYSICAL_RANGE`` bounds apply)."""
-    for name, bound in PHYSICAL_RANGE.items():
-        row = fields.get(name)
-        if row is None:
-            continue
-        largest = max(map(abs, row)) if type(row) is list else abs(row)
         if largest > bound:
             raise _out_of_range(name, bound, largest)
 

@@ -523,7 +523,7 @@ def _unpack(payload: bytes) -> dict[str, Any]:
             f"unknown schema version {version!r} (this build reads {SCHEMA_VERSION})"
         )
     kind = obj.get("type")
-    if kind not in FIELDS:
+    if type(kind) is not str or kind not in FIELDS:
         raise PayloadError(f"unknown message type {kind!r}; one of {', '.join(FIELDS)}")
     return obj
 
@@ -540,14 +540,11 @@ def _one_sample_plan(kind: str) -> tuple[tuple[Any, ...], ...]:
     return tuple(plan)
 
 
-def _one_sample_fields(
-    kind: str, obj: dict[str, Any], arrays: bool = False
-) -> dict[str, Any] | None:
-    """The fields of a one-sample block map when each is well formed, a column as its one
-    sample's value (a number, or a list of the column's width) or, with ``arrays``, as decode
+def _one_sample_fields(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
+    """The fields of a one-sample block map when each is well formed, a column as decode
     returns it (an array of one row); None otherwise (the general path then says what is
-    wrong). A live device sends one sample per message, so this is the path of nearly every
-    payload."""
+    wrong). A live device sends one sample per message, so this is the path of most payloads
+    decoded one at a time (common.bulk_decode reads many at once)."""
     values: dict[str, Any] = {}
     for spec, name, required, width, accepted, finite in _ONE_SAMPLE_PLANS[kind]:
         value = obj.get(name)
@@ -567,58 +564,12 @@ def _one_sample_fields(
             return None
         if finite and not math.isfinite(sum(row)):
             return None
-        values[name] = np.array(value, dtype=_DTYPES[spec.kind]) if arrays else value[0]
+        values[name] = np.array(value, dtype=_DTYPES[spec.kind])
     return values
-
-
-def decode_sample(payload: bytes, kind: str) -> dict[str, Any] | None:
-    """The fields of a well-formed one-sample ``kind`` block, checked as decode checks them, a
-    column as its sample's value (a number, or a list of the column's width); None for any
-    other payload (``decode`` then takes it, or says what is wrong with it). Cheaper than
-    ``decode`` where samples are joined again into blocks (``block_of_samples``)."""
-    try:
-        obj = _unpack(payload)
-    except PayloadError:
-        return None
-    n = obj.get("n")
-    if obj["type"] != kind or type(n) is not int or n != 1:
-        return None
-    try:
-        return _one_sample_fields(kind, obj)
-    except PayloadError:
-        return None
-
-
-def block_of_samples(kind: str, samples: list[dict[str, Any]]) -> Message:
-    """One ``kind`` block of samples as ``decode_sample`` gives them, in order; what is not a
-    column is taken from the first. ValueError when an optional column is in some of them only."""
-    first = samples[0]
-    one = len(samples) == 1
-    values: dict[str, Any] = {}
-    for name, dtype in _SAMPLE_FIELDS[kind]:
-        if name not in first:
-            if not one and any(name in sample for sample in samples):
-                raise ValueError(f"column {name!r} is in some of the samples only")
-            continue
-        if dtype is None:
-            values[name] = first[name]
-        elif one:
-            values[name] = np.array([first[name]], dtype=dtype)
-        else:
-            try:
-                values[name] = np.array([sample[name] for sample in samples], dtype=dtype)
-            except KeyError:
-                raise ValueError(f"column {name!r} is in some of the samples only") from None
-    return TYPES[kind](**values)
 
 
 _ONE_SAMPLE_PLANS = {kind: _one_sample_plan(kind) for kind in BLOCK_KINDS}
 _ENCODE_PLANS = {kind: _encode_plan(kind) for kind in BLOCK_KINDS}
-_SAMPLE_FIELDS = {
-    kind: tuple((s.name, _DTYPES[s.kind] if s.per_sample else None) for s in FIELDS[kind])
-    for kind in BLOCK_KINDS
-}
-"""Per field of a block kind: its name and, for a column, its dtype (None: not a column)."""
 
 
 def decode(payload: bytes, expected: str | None = None) -> Message:
@@ -633,7 +584,7 @@ def decode(payload: bytes, expected: str | None = None) -> Message:
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise PayloadError(f"field 'n': expected a sample count >= 1, got {n!r}")
         if n == 1:
-            fast = _one_sample_fields(kind, obj, arrays=True)
+            fast = _one_sample_fields(kind, obj)
             if fast is not None:
                 return TYPES[kind](**fast)
     values: dict[str, Any] = {}

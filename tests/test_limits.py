@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common import messages
-from common.limits import DEFAULT_LIMITS, LimitExceeded, check_message, check_sample, check_size
+from common.limits import DEFAULT_LIMITS, LimitExceeded, check_message, check_size
 from services.runtime import RejectionLog
 
 
@@ -44,11 +44,11 @@ def test_values_beyond_a_sensors_range_and_oversized_payloads_are_refused():
     imu.acc[1, 0] = 1e308
     with pytest.raises(LimitExceeded, match="out_of_range: acc"):
         check_message(imu)
-    one = messages.decode_sample(messages.encode(messages.take(imu, slice(1, 2))), "imu")
+    one = messages.decode(messages.encode(messages.take(imu, slice(1, 2))), "imu")
     with pytest.raises(LimitExceeded, match=r"out_of_range: acc beyond ±2000 \(largest 1e\+308\)"):
-        check_sample(one)
-    one["acc"][0] = 1999.0
-    check_sample(one)
+        check_message(one)
+    one.acc[0, 0] = 1999.0
+    check_message(one)
     with pytest.raises(LimitExceeded, match="payload_too_large"):
         check_size("imu", DEFAULT_LIMITS.max_payload_bytes["imu"] + 1)
     check_size("imu", DEFAULT_LIMITS.max_payload_bytes["imu"])

@@ -130,6 +130,8 @@ def corrupt(field, value, base=None):
         (corrupt("v", 99), "unknown schema version 99"),
         (corrupt("v", KeyError), "unknown schema version None"),
         (corrupt("type", "weather"), "unknown message type"),
+        (corrupt("type", ["imu"]), "unknown message type"),
+        (corrupt("type", {"imu": 1}), "unknown message type"),
         (corrupt("acc", KeyError), "missing field 'acc'"),
         (corrupt("acc", [[1.0, 2.0]] * 3), r"expected shape \(3, 3\)"),
         (corrupt("acc", [[1.0, 2.0, 3.0]] * 2), r"expected shape \(3, 3\)"),
@@ -182,39 +184,6 @@ def test_one_sample_blocks_decode_as_the_general_path_does():
             np.testing.assert_array_equal(value, getattr(two, name)[:1])
             np.testing.assert_array_equal(value, getattr(block, name))
         assert one.device == block.device
-
-
-@pytest.mark.parametrize(("payload", "reason"), ONE_SAMPLE_BAD)
-def test_a_sample_decode_would_refuse_is_not_taken_on_the_sample_path(payload, reason):
-    assert m.decode_sample(payload, "imu") is None
-    with pytest.raises(m.PayloadError, match=reason):
-        m.decode(payload, "imu")
-
-
-def test_samples_joined_into_a_block_are_the_blocks_joined():
-    blocks = [imu_block(1, status=np.array([k])) for k in range(3)]
-    for k, block in enumerate(blocks):
-        block.t_device = block.t_device + 0.0025 * k
-        block.counter = block.counter + k
-    samples = [m.decode_sample(m.encode(b), "imu") for b in blocks]
-    assert samples[0]["acc"] == blocks[0].acc[0].tolist()
-    assert samples[0]["counter"] == 65530
-    joined = m.block_of_samples("imu", samples)
-    expected = m.concatenate([m.decode(m.encode(b), "imu") for b in blocks])
-    for name in ("t_device", "counter", "t_host", "acc", "gyr", "status"):
-        np.testing.assert_array_equal(getattr(joined, name), getattr(expected, name))
-        assert getattr(joined, name).dtype == getattr(expected, name).dtype
-    assert joined.device == "d1" and joined.delta_q is None
-    samples[1].pop("status")
-    with pytest.raises(ValueError, match="'status' is in some of the samples only"):
-        m.block_of_samples("imu", samples)
-
-
-def test_the_sample_path_takes_only_one_sample_blocks_of_its_kind():
-    assert m.decode_sample(m.encode(imu_block(2)), "imu") is None
-    assert m.decode_sample(m.encode(imu_block(1)), "mag") is None
-    assert m.decode_sample(b"\xc1 not msgpack", "imu") is None
-    assert m.decode_sample(msgpack.packb({"v": 1, "type": "imu", "n": True}), "imu") is None
 
 
 def test_wrong_type_for_expected_kind():

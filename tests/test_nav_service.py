@@ -225,3 +225,46 @@ def test_blocks_taken_at_once_are_navigated_together_with_one_pose(router_endpoi
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
     finally:
         service.service.close()
+
+
+def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_the_rest(
+    router_endpoint,
+):
+    """One flush of one-sample payloads of two devices (read in bulk), with malformed payloads
+    and two-sample blocks (read one by one) among them: each malformed one is rejected on its
+    key, every good sample is navigated in order, and the filter ends where one fed the good
+    samples alone ends."""
+    from services.navigation.service import NavigationService
+
+    t, acc, gyr = walk_like(2, 400.0)
+    service = NavigationService(NavParams(), bus.BusSettings(connect=(router_endpoint,)))
+    service.service.start()
+    try:
+        service._become_ready()
+        alone = Navigator(NavParams(mag=True))
+        bad = malformed_payloads()
+        sent = rejected = 0
+        i = 0
+        while i + 2 <= len(t):
+            width = 2 if i % 40 == 0 else 1
+            s = slice(i, i + width)
+            for dev in ("foot1", "foot2"):
+                block = imu_block(t[s], acc[s], gyr[s], i, dev)
+                service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
+                if i % 25 == 0:
+                    service.on_imu_payload(f"magstep/dev/{dev}/imu", bad[i // 25 % len(bad)])
+                    rejected += 1
+            sent += width
+            alone.push_columns(t[s], acc[s], gyr[s], np.full((width, 3), np.nan))
+            i += width
+            if i % 64 < width:
+                service.flush_imu()
+        service.flush_imu()
+        counters = service.service.counters()
+        assert counters["imu_samples"] == 2 * sent
+        assert counters["rejected"] == rejected
+        for dev in ("foot1", "foot2"):
+            last = service.devices.find(dev)[0].navigator.snapshot()
+            np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
+    finally:
+        service.service.close()

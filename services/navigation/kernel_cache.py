@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from common import bulk_decode
 from common.ins import kernel
 from common.ins.filter import Navigator, NavParams
 
@@ -81,8 +82,8 @@ def kernel_cached() -> bool:
 
 
 def warm_up(notify: Callable[[str], None] | None = None) -> float:
-    """Run the kernel once (compiling or loading it); tells ``notify`` first when it will
-    compile. Returns the seconds it took."""
+    """Run the kernel and the bulk payload decoder once (compiling or loading them); tells
+    ``notify`` first when the kernel will compile. Returns the seconds it took."""
     drop_stale_cache()
     if notify is not None and not kernel_cached():
         notify(COMPILE_NOTICE)
@@ -92,6 +93,8 @@ def warm_up(notify: Callable[[str], None] | None = None) -> float:
         navigator.push_rows(0.0, [0.0, 0.0, 9.8], [0.0, 0.0, 0.0])
         navigator.predict_row()
         navigator.finish_rows()
+    for kind in bulk_decode.KINDS:
+        bulk_decode.decode_columns([], kind)
     return time.monotonic() - started
 
 

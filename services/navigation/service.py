@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from common import keys, messages, placement
+from common import bulk_decode, keys, messages, placement
 from common.bus import BusSettings, PolledSubscriber
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
-from common.limits import DEFAULT_LIMITS, Limits, check_message, check_sample, check_size
+from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
 from services.devices import DeviceTable
 from services.membership import LiveInstances
 from services.navigation.kernel_cache import warm_up
@@ -239,52 +239,60 @@ _SNAPSHOT_FIELDS = tuple(
 )
 
 
-ImuItem = messages.ImuBlock | dict[str, Any]
-"""What waits to be navigated: a decoded block, or one sample as messages.decode_sample gives it."""
+ImuItem = messages.ImuBlock | int
+"""What waits to be navigated: a decoded block, or the row of one sample in the flush's bulk
+decode (common.bulk_decode)."""
 
 
-def _device_times(item: ImuItem) -> tuple[float, float]:
-    """Device time (s) of the first and last sample of a waiting item."""
-    if isinstance(item, dict):
-        return item["t_device"], item["t_device"]
-    return float(item.t_device[0]), float(item.t_device[-1])
-
-
-def _as_block(item: ImuItem) -> messages.ImuBlock:
-    return messages.block_of_samples("imu", [item]) if isinstance(item, dict) else item
+def _groups(times: list[tuple[float, float]], restart_gap_s: float, span_s: float) -> list[range]:
+    """Consecutive items (first and last device time of each) in groups spanning less than
+    ``span_s`` of device time, never across a device-clock jump (a step back over 1 s or
+    forward over ``restart_gap_s``)."""
+    groups: list[range] = []
+    start = 0
+    for i in range(1, len(times)):
+        step = times[i][0] - times[i - 1][1]
+        span = times[i][1] - times[start][0]
+        if not (-1.0 <= step <= restart_gap_s and span < span_s - 1e-9):
+            groups.append(range(start, i))
+            start = i
+    groups.append(range(start, len(times)))
+    return groups
 
 
 def _merged(
-    items: list[ImuItem], restart_gap_s: float, span_s: float
+    items: list[ImuItem], columns: bulk_decode.Columns | None, restart_gap_s: float, span_s: float
 ) -> list[tuple[messages.ImuBlock, int]]:
-    """Consecutive imu blocks and samples of one device joined into blocks spanning less than
-    ``span_s`` of device time (the pose interval: a pose is due once per joined block, as often
-    as when the samples come one by one), each with the number of payloads in it. Items on
-    either side of a device-clock jump (a restart) are not joined, nor items whose optional
-    columns differ (a device that changed its output configuration)."""
-    times = [_device_times(item) for item in items]
-    groups: list[list[int]] = [[0]]
-    for i in range(1, len(items)):
-        group = groups[-1]
-        step = times[i][0] - times[i - 1][1]
-        span = times[i][1] - times[group[0]][0]
-        if -1.0 <= step <= restart_gap_s and span < span_s - 1e-9:
-            group.append(i)
-        else:
-            groups.append([i])
+    """Consecutive imu blocks and samples (rows of ``columns``, a device's rows following one
+    another) of one device joined into blocks spanning less than ``span_s`` of device time (the
+    pose interval: a pose is due once per joined block, as often as when the samples come one
+    by one), each with the number of payloads in it. Items on either side of a device-clock
+    jump (a restart) are not joined, nor items whose optional columns differ (a device that
+    changed its output configuration)."""
+    t = columns.column("t_device").tolist() if columns is not None else []
+    times = [
+        (t[item], t[item])
+        if type(item) is int
+        else (float(item.t_device[0]), float(item.t_device[-1]))
+        for item in items
+    ]
+
+    def block(item: ImuItem) -> messages.ImuBlock:
+        return columns.block(item, item + 1) if type(item) is int else item
+
     out: list[tuple[messages.ImuBlock, int]] = []
-    for group in groups:
-        members = [items[i] for i in group]
-        if len(members) == 1:
-            out.append((_as_block(members[0]), 1))
-            continue
+    for group in _groups(times, restart_gap_s, span_s):
+        first, last = items[group[0]], items[group[-1]]
         try:
-            if all(isinstance(member, dict) for member in members):
-                out.append((messages.block_of_samples("imu", members), len(members)))
+            if type(first) is int and type(last) is int and last - first == len(group) - 1:
+                out.append((columns.block(first, last + 1), len(group)))
+            elif len(group) == 1:
+                out.append((block(first), 1))
             else:
-                out.append((messages.concatenate([_as_block(m) for m in members]), len(members)))
+                joined = messages.concatenate([block(items[i]) for i in group])
+                out.append((joined, len(group)))
         except (TypeError, ValueError):
-            out.extend((_as_block(member), 1) for member in members)
+            out.extend((block(items[i]), 1) for i in group)
     return out
 
 
@@ -344,6 +352,9 @@ class NavigationService:
         self._early_samples = 0
         self._ingest = threading.Lock()
         self._pending: dict[str, list[ImuItem]] = {}
+        self._arrived: list[tuple[str, bytes]] = []
+        self._columns: bulk_decode.Columns | None = None
+        self._key_devices: dict[str, str] = {}
         self._mag: PolledSubscriber | None = None
         self._pose_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
         self._flushing = threading.Lock()
@@ -522,57 +533,100 @@ class NavigationService:
         return parsed[0]
 
     def on_imu_payload(self, key: str, payload: bytes) -> None:
-        """An imu payload: routed at once when the kernel is ready; before, checked and kept in
-        arrival order to be routed when it is."""
+        """An imu payload: kept for the next flush when the kernel is ready; before, checked
+        and kept in arrival order to be routed when it is."""
         check_size("imu", len(payload), self.service.limits)
         if self.ready.is_set():
-            self._route_imu(key, payload, None)
+            self._arrived.append((key, payload))
             return
         block = messages.decode(payload, "imu")
         check_message(block, self.service.limits)
         self._admit(lambda k, b: self._route_imu(k, payload, b), key, block)
 
-    def _route_imu(self, key: str, payload: bytes, block: messages.ImuBlock | None) -> None:
-        """Kept undecoded when another instance owns the device; else decoded (unless it was),
-        checked and navigated, taking the device over first when it just came to this one."""
-        dev = self._device_name(key)
+    def _navigates(self, dev: str, payload: bytes) -> bool:
+        """Whether this instance navigates ``dev`` now; when not, the payload is kept
+        undecoded for a hand-over (and the device given away if it was navigated here)."""
         if self.owner(dev) != self.instance:
             if dev in self.devices:
                 self._give(dev)
             standby, _ = self.standby.get(dev, Standby)
             standby.keep(payload, time.monotonic())
-            return
+            return False
         if dev not in self.devices:
             standby = self.standby.find(dev)
             if standby is not None and not self._ready_to_take(standby, dev):
                 standby.keep(payload, time.monotonic())
-                return
+                return False
             self.devices.admit(dev)
-        item: ImuItem | None = block
-        if item is None:
-            item = messages.decode_sample(payload, "imu")
-            if item is not None:
-                check_sample(item)
-            else:
-                item = messages.decode(payload, "imu")
-                check_message(item, self.service.limits)
-        self._pending.setdefault(dev, []).append(item)
+        return True
+
+    def _route_imu(self, key: str, payload: bytes, block: messages.ImuBlock) -> None:
+        """A decoded block, queued for its device when this instance navigates it."""
+        dev = self._device_name(key)
+        if self._navigates(dev, payload):
+            self._pending.setdefault(dev, []).append(block)
+
+    def _route_arrived(self) -> None:
+        """Route the payloads that came since the last flush: those of devices navigated here
+        decoded in one bulk pass (common.bulk_decode), in device order, any it leaves decoded
+        one by one, and queued per device in arrival order; a payload that fails is rejected
+        on its key."""
+        arrived, self._arrived = self._arrived, []
+        if not arrived:
+            return
+        by_device: dict[str, list[tuple[str, bytes]]] = {}
+        names = self._key_devices
+        for key, payload in arrived:
+            dev = names.get(key)
+            if dev is None:
+                try:
+                    dev = self._device_name(key)
+                except ValueError as exc:
+                    self.service.reject(key, exc)
+                    continue
+                if len(names) < OWNER_CACHE_PER_DEVICE * self.service.limits.max_devices:
+                    names[key] = dev
+            if self._navigates(dev, payload):
+                by_device.setdefault(dev, []).append((key, payload))
+        if not by_device:
+            return
+        routed = [entry for entries in by_device.values() for entry in entries]
+        columns = self._columns = bulk_decode.decode_columns([p for _, p in routed], "imu")
+        accepted = columns.accepted.tolist()
+        row = 0
+        for dev, entries in by_device.items():
+            items = self._pending.setdefault(dev, [])
+            for key, payload in entries:
+                if accepted[row]:
+                    items.append(row)
+                else:
+                    try:
+                        block = messages.decode(payload, "imu")
+                        check_message(block, self.service.limits)
+                        items.append(block)
+                    except messages.PayloadError as exc:
+                        self.service.reject(key, exc)
+                row += 1
 
     def flush_imu(self) -> None:
-        """Navigate the blocks routed since the last flush (what the imu subscription took off
-        its channel at once): the corrected fields that came meanwhile first, then each device's
-        blocks in one filter run, with one pose and state when due. The fields are taken here,
-        on the thread that pairs them, rather than by a thread of their own contending for the
-        GIL while a pose is put."""
+        """Navigate the payloads that came since the last flush (what the imu subscription took
+        off its channel at once): the corrected fields that came meanwhile first, then each
+        device's samples in one filter run, with one pose and state when due. The fields are
+        taken here, on the thread that pairs them, rather than by a thread of their own
+        contending for the GIL while a pose is put."""
         with self._flushing:
             if self._mag is not None:
                 self._mag.drain()
+            self._route_arrived()
             self._navigate_pending()
 
     def _navigate_pending(self) -> None:
         pending, self._pending = self._pending, {}
-        for dev, blocks in pending.items():
-            for block, payloads in _merged(blocks, self.restart_gap_s, self._pose_interval_s):
+        columns, self._columns = self._columns, None
+        for dev, items in pending.items():
+            for block, payloads in _merged(
+                items, columns, self.restart_gap_s, self._pose_interval_s
+            ):
                 try:
                     self._navigate(dev, block)
                 except (messages.PayloadError, ValueError) as exc:

@@ -1,0 +1,430 @@
+"""Many one-sample block payloads (imu, mag) decoded at once, in compiled code.
+
+A live device sends one sample per message, hundreds per second per device; unpacking and
+checking each in Python costs several times what navigating it does. ``decode_columns`` reads a
+batch of payloads in one pass of a numba function over their joined bytes and gives their
+columns. It accepts only what it checks completely: a msgpack map of the kind's fields
+(``messages.FIELDS``) with ``v`` the schema version and ``n`` 1, every field of its kind and
+width, floats finite and within ``limits.PHYSICAL_RANGE``, no field twice, no nil, ASCII strings,
+no bytes after the map. Every other payload is marked for the general path
+(``messages.decode`` then ``limits.check_message``), which decodes it or says what is wrong; so
+a payload accepted here decodes there to the same values.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from common import messages
+from common.limits import PHYSICAL_RANGE
+
+KINDS = ("imu", "mag")
+"""The block kinds read here: their fields are strings, integers and float columns."""
+
+ROLE_VERSION, ROLE_TYPE, ROLE_COUNT, ROLE_STRING, ROLE_INTEGER, ROLE_COLUMN = range(6)
+_LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+KEY_START, KEY_LENGTH, KEY_ROLE, KEY_WIDTH, KEY_FLOAT, KEY_FINITE, KEY_SLOT, KEY_REQUIRED = range(8)
+"""Columns of a table's key rows: where its name lies in the name bytes and how long it is,
+its role, width (0: one value per sample), whether it is stored as float, must be finite, its
+first slot (in the float or integer store; a string's start and length take two integer slots
+after the integers) and whether it is required."""
+
+
+@dataclass(frozen=True)
+class _Table:
+    """One kind's keys as the parser reads them."""
+
+    names: tuple[str, ...]
+    keys: np.ndarray
+    bound: np.ndarray
+    key_bytes: np.ndarray
+    type_bytes: np.ndarray
+    n_floats: int
+    n_ints: int
+    pattern_bits: np.ndarray
+
+
+def _table(kind: str) -> _Table:
+    """The parser's table of ``kind`` from the wire contract's field table."""
+    rows: list[tuple[str, int, int, str, bool, float, bool]] = [
+        (name, role, 0, "int", False, math.inf, True)
+        for name, role in (("v", ROLE_VERSION), ("type", ROLE_TYPE), ("n", ROLE_COUNT))
+    ]
+    for spec in messages.FIELDS[kind]:
+        if spec.per_sample and spec.kind in ("float", "int") and not isinstance(spec.width, tuple):
+            role, store, width = ROLE_COLUMN, spec.kind, spec.width or 0
+        elif not spec.per_sample and spec.kind == "str":
+            role, store, width = ROLE_STRING, "str", 0
+        elif not spec.per_sample and spec.kind == "int" and spec.width is None:
+            role, store, width = ROLE_INTEGER, "int", 0
+        else:
+            raise ValueError(f"field {spec.name!r} of {kind!r} is not read in bulk")
+        bound = PHYSICAL_RANGE.get(spec.name, math.inf)
+        finite = spec.finite and store == "float"
+        rows.append((spec.name, role, width, store, finite, bound, spec.required))
+    sizes = {"float": 0, "int": 0, "str": 0}
+    for _, _, width, store, *_ in rows[3:]:
+        sizes[store] += 2 if store == "str" else max(width, 1)
+    filled = {"float": 0, "int": 0, "str": sizes["int"]}
+    encoded = [row[0].encode() for row in rows]
+    keys = np.zeros((len(rows), 8), dtype=np.int64)
+    start = 0
+    for k, ((_, role, width, store, finite, _, required), name) in enumerate(
+        zip(rows, encoded, strict=True)
+    ):
+        slot = 0
+        if k >= 3:
+            slot = filled[store]
+            filled[store] += 2 if store == "str" else max(width, 1)
+        keys[k] = (start, len(name), role, width, store == "float", finite, slot, required)
+        start += len(name)
+    return _Table(
+        names=tuple(row[0] for row in rows),
+        keys=keys,
+        bound=np.array([row[5] for row in rows], dtype=np.float64),
+        key_bytes=np.frombuffer(b"".join(encoded), dtype=np.uint8).copy(),
+        type_bytes=np.frombuffer(kind.encode(), dtype=np.uint8).copy(),
+        n_floats=sizes["float"],
+        n_ints=sizes["int"] + sizes["str"],
+        pattern_bits=np.left_shift(1, np.arange(len(rows), dtype=np.int64)),
+    )
+
+
+@numba.njit(cache=True)
+def _unsigned(buf, i, size):
+    value = np.int64(0)
+    for k in range(size):
+        value = (value << 8) | np.int64(buf[i + k])
+    return value
+
+
+@numba.njit(cache=True)
+def _number(buf, i, end, bits8, as_f8, bits4, as_f4):
+    """(ok, is_integer, integer, float, next index) of the msgpack number at ``i``."""
+    if i >= end:
+        return False, False, np.int64(0), 0.0, i
+    b = buf[i]
+    if b <= 0x7F:
+        return True, True, np.int64(b), 0.0, i + 1
+    if b >= 0xE0:
+        return True, True, np.int64(b) - 256, 0.0, i + 1
+    if b == 0xCB or b == 0xCA:
+        size = 8 if b == 0xCB else 4
+        if i + 1 + size > end:
+            return False, False, np.int64(0), 0.0, i
+        bits = bits8 if size == 8 else bits4
+        for k in range(size):
+            bits[size - 1 - k if _LITTLE_ENDIAN else k] = buf[i + 1 + k]
+        value = as_f8[0] if size == 8 else np.float64(as_f4[0])
+        return True, False, np.int64(0), value, i + 1 + size
+    if 0xCC <= b <= 0xD3:
+        signed = b >= 0xD0
+        size = 1 << (b - (0xD0 if signed else 0xCC))
+        if i + 1 + size > end or (size == 8 and not signed and buf[i + 1] >= 0x80):
+            return False, False, np.int64(0), 0.0, i
+        value = _unsigned(buf, i + 1, size)
+        if signed and size < 8 and value >= (np.int64(1) << (8 * size - 1)):
+            value -= np.int64(1) << (8 * size)
+        return True, True, value, 0.0, i + 1 + size
+    return False, False, np.int64(0), 0.0, i
+
+
+@numba.njit(cache=True)
+def _length(buf, i, end, fix_low, fix_high, first_sized, smallest):
+    """(length, next index) of a msgpack header of one family at ``i``: its fix form
+    ``fix_low``..``fix_high`` (length in the low bits), then its sized forms from
+    ``first_sized`` with lengths of ``smallest`` to 4 bytes; length -1 when the byte at ``i``
+    is not of that family."""
+    if i >= end:
+        return np.int64(-1), i
+    b = buf[i]
+    if fix_low <= b <= fix_high:
+        return np.int64(b - fix_low), i + 1
+    step = np.int64(b) - first_sized
+    size = smallest << step
+    if step < 0 or size > 4 or i + 1 + size > end:
+        return np.int64(-1), i
+    return _unsigned(buf, i + 1, size), i + 1 + size
+
+
+@numba.njit(cache=True)
+def _string(buf, i, end):
+    """(start, length, next index) of an ASCII msgpack string at ``i``; length -1 otherwise."""
+    length, j = _length(buf, i, end, 0xA0, 0xBF, 0xD9, 1)
+    if length < 0 or j + length > end:
+        return j, np.int64(-1), i
+    for k in range(j, j + length):
+        if buf[k] >= 0x80:
+            return j, np.int64(-1), i
+    return j, length, j + length
+
+
+@numba.njit(cache=True)
+def _array(buf, i, end):
+    return _length(buf, i, end, 0x90, 0x9F, 0xDC, 2)
+
+
+@numba.njit(cache=True)
+def _skip(buf, i, end):
+    """The index after the value at ``i`` (numbers, nil, booleans, ASCII strings, arrays of
+    those); -1 for anything else (maps, binary, extensions), left to the general path."""
+    todo = 1
+    while todo > 0:
+        if i >= end:
+            return -1
+        todo -= 1
+        b = buf[i]
+        if b <= 0x7F or b >= 0xE0 or b == 0xC0 or b == 0xC2 or b == 0xC3:
+            i += 1
+        elif b == 0xCA:
+            i += 5
+        elif b == 0xCB:
+            i += 9
+        elif 0xCC <= b <= 0xCF:
+            i += 1 + (1 << (b - 0xCC))
+        elif 0xD0 <= b <= 0xD3:
+            i += 1 + (1 << (b - 0xD0))
+        elif 0xA0 <= b <= 0xBF or 0xD9 <= b <= 0xDB:
+            _, length, i = _string(buf, i, end)
+            if length < 0:
+                return -1
+        elif 0x90 <= b <= 0x9F or b == 0xDC or b == 0xDD:
+            length, i = _array(buf, i, end)
+            if length < 0:
+                return -1
+            todo += length
+        else:
+            return -1
+    return i if i <= end else -1
+
+
+@numba.njit(cache=True)
+def _parse(buf, ends, keys, bound, key_bytes, type_bytes, flags, floats, ints):
+    """Parse the payloads ending at ``ends`` in ``buf``; per payload p: flags[p, 0] accepted,
+    flags[p, 1 + k] key k present; its float columns in floats[p], integers then string
+    (start, length) pairs in ints[p]."""
+    bits8 = np.zeros(8, dtype=np.uint8)
+    bits4 = np.zeros(4, dtype=np.uint8)
+    as_f8 = bits8.view(np.float64)
+    as_f4 = bits4.view(np.float32)
+    n_keys = len(keys)
+    start = 0
+    for p in range(len(ends)):
+        end = ends[p]
+        i = start
+        start = end
+        flags[p, :] = False
+        if i >= end or not (0x80 <= buf[i] <= 0x8F):
+            continue
+        entries = buf[i] & 0x0F
+        i += 1
+        good = True
+        for _ in range(entries):
+            name_at, name_len, i = _string(buf, i, end)
+            if name_len < 0:
+                good = False
+                break
+            k = -1
+            for q in range(n_keys):
+                if keys[q, KEY_LENGTH] == name_len:
+                    same = True
+                    for c in range(name_len):
+                        if key_bytes[keys[q, KEY_START] + c] != buf[name_at + c]:
+                            same = False
+                            break
+                    if same:
+                        k = q
+                        break
+            if k < 0:
+                i = _skip(buf, i, end)
+                if i < 0:
+                    good = False
+                    break
+                continue
+            if flags[p, 1 + k]:
+                good = False
+                break
+            flags[p, 1 + k] = True
+            r = keys[k, KEY_ROLE]
+            at_slot = keys[k, KEY_SLOT]
+            if r == ROLE_VERSION or r == ROLE_COUNT or r == ROLE_INTEGER:
+                ok, integer, value, _, i = _number(buf, i, end, bits8, as_f8, bits4, as_f4)
+                if not ok or not integer or (r != ROLE_INTEGER and value != 1):
+                    good = False
+                    break
+                if r == ROLE_INTEGER:
+                    ints[p, at_slot] = value
+            elif r == ROLE_TYPE or r == ROLE_STRING:
+                at, length, i = _string(buf, i, end)
+                if length < 0:
+                    good = False
+                    break
+                if r == ROLE_TYPE:
+                    if length != len(type_bytes):
+                        good = False
+                        break
+                    for c in range(length):
+                        if buf[at + c] != type_bytes[c]:
+                            good = False
+                    if not good:
+                        break
+                else:
+                    ints[p, at_slot] = at
+                    ints[p, at_slot + 1] = length
+            else:
+                rows, i = _array(buf, i, end)
+                if rows != 1:
+                    good = False
+                    break
+                w = keys[k, KEY_WIDTH]
+                if w > 0:
+                    items, i = _array(buf, i, end)
+                    if items != w:
+                        good = False
+                        break
+                for c in range(max(w, 1)):
+                    ok, integer, value, real, i = _number(buf, i, end, bits8, as_f8, bits4, as_f4)
+                    if not ok:
+                        good = False
+                        break
+                    if keys[k, KEY_FLOAT]:
+                        x = np.float64(value) if integer else real
+                        if (keys[k, KEY_FINITE] and not np.isfinite(x)) or abs(x) > bound[k]:
+                            good = False
+                            break
+                        floats[p, at_slot + c] = x
+                    elif integer:
+                        ints[p, at_slot + c] = value
+                    else:
+                        good = False
+                        break
+                if not good:
+                    break
+        if not good or i != end:
+            continue
+        for q in range(n_keys):
+            if keys[q, KEY_REQUIRED] and not flags[p, 1 + q]:
+                good = False
+        flags[p, 0] = good
+
+
+_TABLES = {kind: _table(kind) for kind in KINDS}
+
+
+@dataclass(frozen=True)
+class Columns:
+    """The columns of a batch of payloads of one kind; rows of payloads not ``accepted`` hold
+    nothing (give those to ``messages.decode``)."""
+
+    kind: str
+    flags: np.ndarray
+    floats: np.ndarray
+    ints: np.ndarray
+    buffer: bytes
+    patterns: np.ndarray
+    """Per payload, which fields it carries, as the bits of one integer."""
+
+    @property
+    def accepted(self) -> np.ndarray:
+        """Per payload, whether it was read here."""
+        return self.flags[:, 0]
+
+    def _key(self, name: str) -> np.ndarray:
+        table = _TABLES[self.kind]
+        return table.keys[table.names.index(name)]
+
+    def column(self, name: str) -> np.ndarray:
+        """A per-sample column: (payloads,) or (payloads, width), the dtype of its field."""
+        key = self._key(name)
+        if key[KEY_ROLE] != ROLE_COLUMN:
+            raise KeyError(f"{name!r} is not a column of {self.kind!r}")
+        store = self.floats if key[KEY_FLOAT] else self.ints
+        first, width = int(key[KEY_SLOT]), int(key[KEY_WIDTH])
+        return store[:, first] if width == 0 else store[:, first : first + width]
+
+    def has(self, name: str) -> np.ndarray:
+        """Per payload, whether it carries field ``name``."""
+        return self.flags[:, 1 + _TABLES[self.kind].names.index(name)]
+
+    def value(self, name: str, row: int) -> str | int:
+        """A field that is not a column (a string or an integer) of payload ``row``."""
+        key = self._key(name)
+        slot = int(key[KEY_SLOT])
+        if key[KEY_ROLE] == ROLE_INTEGER:
+            return int(self.ints[row, slot])
+        at, length = int(self.ints[row, slot]), int(self.ints[row, slot + 1])
+        return self.buffer[at : at + length].decode("ascii")
+
+    def block(self, start: int, stop: int) -> messages.Message:
+        """The accepted payloads ``start``..``stop - 1`` as one block: columns joined, the
+        other fields from the first. ValueError when an optional field is in some only."""
+        pattern = int(self.patterns[start])
+        if stop - start > 1 and not (self.patterns[start:stop] == pattern).all():
+            raise ValueError("an optional field is in some of the samples only")
+        values: dict[str, object] = {}
+        for name, role, slot, end, is_float in _plan(self.kind, pattern):
+            if role == ROLE_COLUMN:
+                store = self.floats if is_float else self.ints
+                cut = store[start:stop, slot] if end == 0 else store[start:stop, slot:end]
+                values[name] = cut.copy()
+            elif role == ROLE_INTEGER:
+                values[name] = int(self.ints[start, slot])
+            else:
+                at, length = int(self.ints[start, slot]), int(self.ints[start, slot + 1])
+                values[name] = self.buffer[at : at + length].decode("ascii")
+        return messages.TYPES[self.kind](**values)
+
+
+_PLANS: dict[tuple[str, int], tuple[tuple[str, int, int, int, bool], ...]] = {}
+
+
+def _plan(kind: str, pattern: int) -> tuple[tuple[str, int, int, int, bool], ...]:
+    """The fields a payload of ``kind`` with presence ``pattern`` carries: name, role, first
+    slot, the slot after a row (columns of a width; 0 for one value), stored as float."""
+    plan = _PLANS.get((kind, pattern))
+    if plan is None:
+        table = _TABLES[kind]
+        rows = []
+        for k, name in enumerate(table.names[3:], start=3):
+            if pattern >> k & 1:
+                key = table.keys[k]
+                slot, width = int(key[KEY_SLOT]), int(key[KEY_WIDTH])
+                rows.append(
+                    (
+                        name,
+                        int(key[KEY_ROLE]),
+                        slot,
+                        slot + width if width else 0,
+                        bool(key[KEY_FLOAT]),
+                    )
+                )
+        plan = _PLANS[(kind, pattern)] = tuple(rows)
+    return plan
+
+
+def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
+    """Parse ``payloads`` (each one msgpack message) as one-sample ``kind`` blocks; see the
+    module docstring for what is accepted."""
+    if kind not in _TABLES:
+        raise ValueError(f"{kind!r} is not read in bulk; one of {', '.join(KINDS)}")
+    table = _TABLES[kind]
+    count = len(payloads)
+    buffer = b"".join(payloads)
+    ends = np.cumsum(np.fromiter(map(len, payloads), dtype=np.int64, count=count))
+    flags = np.empty((count, 1 + len(table.names)), dtype=np.bool_)
+    floats = np.empty((count, table.n_floats))
+    ints = np.empty((count, table.n_ints), dtype=np.int64)
+    buf = np.frombuffer(buffer, dtype=np.uint8)
+    _parse(
+        buf, ends, table.keys, table.bound, table.key_bytes, table.type_bytes, flags, floats, ints
+    )
+    patterns = flags[:, 1:] @ table.pattern_bits
+    return Columns(kind, flags, floats, ints, buffer, patterns)

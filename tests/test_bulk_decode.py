@@ -1,0 +1,215 @@
+"""common.bulk_decode against messages.decode: on real MTi captures, on hostile payloads, and
+on every truncation and random corruption of real payloads."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import shared_data_path
+
+from common import bulk_decode, messages
+from common.limits import check_message
+from services.acquisition.replay import MTLogReplay
+from services.acquisition.service import blocks
+
+CAPTURES = ("xsens/mtig710-float32-imu/output.bin", "xsens/mtig710-float32-mag/output.bin")
+
+
+def one_sample_payloads(capture: str) -> dict[str, list[bytes]]:
+    """What acquisition publishes for each sample of a real capture, one sample per message."""
+    samples = [s for batch in MTLogReplay(str(shared_data_path(capture))).batches() for s in batch]
+    out: dict[str, list[bytes]] = {"imu": [], "mag": []}
+    for sample in samples:
+        for block in blocks("foot", [sample]):
+            if block is not None:
+                out[block.KIND].append(messages.encode(block))
+    return out
+
+
+def assert_same_block(got: messages.Message, want: messages.Message) -> None:
+    for spec in messages.FIELDS[want.KIND]:
+        a, b = getattr(got, spec.name), getattr(want, spec.name)
+        if isinstance(b, np.ndarray):
+            assert isinstance(a, np.ndarray) and a.dtype == b.dtype, spec.name
+            np.testing.assert_array_equal(a, b, err_msg=spec.name)
+            assert a.flags.c_contiguous
+        else:
+            assert a == b, spec.name
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("capture", CAPTURES)
+def test_real_one_sample_payloads_decode_as_decode_does(capture):
+    by_kind = one_sample_payloads(capture)
+    assert by_kind["imu" if capture == CAPTURES[0] else "mag"]
+    for kind, payloads in by_kind.items():
+        if not payloads:
+            continue
+        columns = bulk_decode.decode_columns(payloads, kind)
+        assert columns.accepted.all()
+        decoded = [messages.decode(p, kind) for p in payloads]
+        for row, want in enumerate(decoded):
+            assert_same_block(columns.block(row, row + 1), want)
+        assert_same_block(columns.block(0, len(payloads)), messages.concatenate(decoded))
+    if by_kind["imu"]:
+        imu = bulk_decode.decode_columns(by_kind["imu"], "imu")
+        assert imu.has("delta_q").all() and imu.has("status").all()
+        assert imu.value("device", 0) == "foot"
+
+
+def corrected_mag(**changes) -> bytes:
+    obj = {
+        "v": 1, "type": "mag", "device": "d2", "n": 1, "t_device": [12.5], "counter": [7],
+        "t_host": [1.7e9], "magnetic_field": [[20.0, -3.5, 41.0]], "unit": "uT",
+        "calibration_version": 3,
+    }  # fmt: skip
+    obj.update(changes)
+    return msgpack.packb(obj)
+
+
+def test_a_corrected_mag_sample_keeps_its_unit_and_calibration_version():
+    columns = bulk_decode.decode_columns([corrected_mag(), corrected_mag(counter=[8])], "mag")
+    assert columns.accepted.tolist() == [True, True]
+    block = columns.block(0, 2)
+    assert_same_block(
+        block,
+        messages.concatenate([messages.decode(corrected_mag(), "mag"),
+                              messages.decode(corrected_mag(counter=[8]), "mag")]),
+    )  # fmt: skip
+    assert block.unit == "uT" and block.calibration_version == 3
+
+
+def imu_sample(**changes) -> dict:
+    obj = {
+        "v": 1, "type": "imu", "device": "d1", "n": 1, "t_device": [0.5], "counter": [65530],
+        "t_host": [1.7e9], "acc": [[0.1, -0.2, 9.8]], "gyr": [[0.01, 0.0, -0.3]],
+    }  # fmt: skip
+    obj.update(changes)
+    return obj
+
+
+def packed(obj: dict, tail: bytes = b"") -> bytes:
+    return msgpack.packb(obj) + tail
+
+
+REFUSED = {
+    "missing acc": packed({k: v for k, v in imu_sample().items() if k != "acc"}),
+    "acc of two": packed(imu_sample(acc=[[1.0, 2.0]])),
+    "acc not nested": packed(imu_sample(acc=[1.0, 2.0, 3.0])),
+    "acc of strings": packed(imu_sample(acc=[["a", "b", "c"]])),
+    "NaN gyr": packed(imu_sample(gyr=[[math.nan, 0.0, 0.0]])),
+    "inf time": packed(imu_sample(t_device=[math.inf])),
+    "fractional counter": packed(imu_sample(counter=[0.5])),
+    "boolean counter": packed(imu_sample(counter=[True])),
+    "nested counter": packed(imu_sample(counter=[[1]])),
+    "device not a string": packed(imu_sample(device=5)),
+    "n of 2": packed(imu_sample(n=2)),
+    "n absent": packed({k: v for k, v in imu_sample().items() if k != "n"}),
+    "schema version 2": packed(imu_sample(v=2)),
+    "type mag": packed(imu_sample(type="mag")),
+    "nil acc": packed(imu_sample(acc=None)),
+    "acc beyond range": packed(imu_sample(acc=[[1e308, 0.0, 0.0]])),
+    "gyr beyond range": packed(imu_sample(gyr=[[0.0, -250.0, 0.0]])),
+    "trailing byte": packed(imu_sample(), b"\x00"),
+    "not a map": msgpack.packb([1, 2, 3]),
+    "empty": b"",
+    "reserved byte": b"\xc1\x00",
+    "duplicate key": msgpack.packb(imu_sample())[:-1]
+    + b"\xa3acc"
+    + msgpack.packb([[1.0, 2.0, 3.0]]),
+}
+"""Payloads bulk decoding leaves to the general path: each refused there, or (the last one,
+and multi-sample or non-ASCII ones below) read there by its own rules."""
+
+GENERAL_PATH_READS = {
+    "two samples": messages.encode(
+        messages.ImuBlock(
+            device="d1",
+            t_device=np.array([0.0, 0.01]),
+            counter=np.array([1, 2]),
+            t_host=np.array([1.0, 1.0]),
+            acc=np.zeros((2, 3)),
+            gyr=np.zeros((2, 3)),
+        )
+    ),  # fmt: skip
+    "non-ASCII device": packed(imu_sample(device="pied-gauche-é")),
+    "unknown key holding a map": packed(imu_sample(extra={"a": 1})),
+    "huge unsigned counter": packed(imu_sample(counter=[2**63 + 5])),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REFUSED))
+def test_a_payload_decode_refuses_is_not_accepted_and_spoils_no_neighbour(name):
+    good = packed(imu_sample())
+    columns = bulk_decode.decode_columns([good, REFUSED[name], good], "imu")
+    assert columns.accepted.tolist() == [True, False, True]
+    assert_same_block(columns.block(2, 3), messages.decode(good, "imu"))
+    if name != "duplicate key":
+        with pytest.raises(messages.PayloadError):
+            check_message(messages.decode(REFUSED[name], "imu"))
+
+
+@pytest.mark.parametrize("name", sorted(GENERAL_PATH_READS))
+def test_payloads_outside_the_bulk_form_are_left_to_the_general_path(name):
+    columns = bulk_decode.decode_columns([GENERAL_PATH_READS[name]], "imu")
+    assert not columns.accepted.any()
+    if name != "huge unsigned counter":
+        messages.decode(GENERAL_PATH_READS[name], "imu")
+
+
+def test_other_number_encodings_and_unknown_keys_are_read():
+    raw = imu_sample(acc=[[1, -2, 9]], counter=[2**40], t_device=[3], extra=[1, "x", None])
+    single = msgpack.packb(raw, use_single_float=True)
+    columns = bulk_decode.decode_columns([packed(raw), single], "imu")
+    assert columns.accepted.tolist() == [True, True]
+    assert_same_block(columns.block(0, 1), messages.decode(packed(raw), "imu"))
+    assert_same_block(columns.block(1, 2), messages.decode(single, "imu"))
+    assert columns.column("counter")[0] == 2**40
+
+
+def test_mixed_optional_columns_are_not_joined_and_unknown_kinds_refused():
+    with_status = packed(imu_sample(status=[3]))
+    columns = bulk_decode.decode_columns([packed(imu_sample()), with_status], "imu")
+    assert columns.has("status").tolist() == [False, True]
+    with pytest.raises(ValueError, match="some of the samples only"):
+        columns.block(0, 2)
+    assert columns.block(1, 2).status.tolist() == [3]
+    with pytest.raises(ValueError, match="not read in bulk"):
+        bulk_decode.decode_columns([with_status], "pose")
+    assert len(bulk_decode.decode_columns([], "imu").accepted) == 0
+
+
+def general_result(payload: bytes) -> messages.Message | None:
+    try:
+        block = messages.decode(payload, "imu")
+        check_message(block)
+    except messages.PayloadError:
+        return None
+    return block
+
+
+@pytest.mark.data
+def test_every_truncation_and_random_corruption_of_real_payloads():
+    """Whatever bulk decoding accepts, the general path accepts with the same values; every
+    cut short payload is refused."""
+    real = one_sample_payloads(CAPTURES[0])["imu"][:20]
+    rng = np.random.default_rng(7)
+    mutated = [p[:cut] for p in real[:3] for cut in range(len(p))]
+    for _ in range(3000):
+        payload = bytearray(real[rng.integers(len(real))])
+        for _ in range(rng.integers(1, 4)):
+            payload[rng.integers(len(payload))] = rng.integers(256)
+        mutated.append(bytes(payload))
+    columns = bulk_decode.decode_columns(mutated, "imu")
+    truncations = sum(len(p) for p in real[:3])
+    assert not columns.accepted[:truncations].any()
+    accepted = columns.accepted.tolist()
+    assert 0 < sum(accepted) < len(mutated)
+    for row, payload in enumerate(mutated):
+        want = general_result(payload)
+        if accepted[row]:
+            assert want is not None, payload
+            assert_same_block(columns.block(row, row + 1), want)
