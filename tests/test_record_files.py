@@ -283,6 +283,8 @@ def test_classify_records_what_it_cannot_use_as_raw():
         msgpack.packb([1, 2, 3]),
         msgpack.packb({"v": 99, "type": "imu", "n": 1}),
         msgpack.packb({"v": 1, "type": "bogus"}),
+        msgpack.packb({"v": 1, "type": ["imu"], "n": 1}),
+        msgpack.packb({"v": 1, "type": {"imu": 1}, "n": 1}),
         msgpack.packb({"v": 1, "type": "imu", "n": 0}),
         msgpack.packb({"v": 1, "type": "imu", "n": True}),
     ]

@@ -95,7 +95,7 @@ def classify(payload: bytes) -> Classified:
     if not isinstance(body, dict) or body.get("v") != messages.SCHEMA_VERSION:
         return _RAW
     kind = body.get("type")
-    if kind not in messages.FIELDS:
+    if type(kind) is not str or kind not in messages.FIELDS:
         return _RAW
     if kind not in messages.BLOCK_KINDS:
         return Classified(kind, body, None)
