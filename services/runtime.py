@@ -59,6 +59,10 @@ coming back from zenoh (a put, a channel's recv) waits at most this long for the
 another Python thread of the process runs, so a pose is not held 5 ms behind a decode."""
 SHUTDOWN_GRACE_S = 20.0
 """How long a service stopped by a signal may take to close before it exits regardless."""
+SIGNAL_POLL_S = 0.25
+"""The longest a waiting main thread sleeps at once. The kernel may hand a SIGTERM to any thread
+of the process (zenoh's among them); Python runs the handler only on the main thread, once it
+runs bytecode again, so a main thread blocked without a timeout never saw such a signal."""
 
 
 class RejectionLog:
@@ -283,8 +287,17 @@ class Service:
             )
 
     def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until a stop is asked for (signal or ``stop()``); True if it was."""
-        return self.stopping.wait(timeout_s)
+        """Block until a stop is asked for (signal or ``stop()``), at most ``timeout_s``; True
+        if it was. Wakes every SIGNAL_POLL_S, so that a signal is handled wherever it landed."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            step = SIGNAL_POLL_S
+            if deadline is not None:
+                step = min(step, deadline - time.monotonic())
+                if step <= 0:
+                    return self.stopping.is_set()
+            if self.stopping.wait(step):
+                return True
 
     def stop(self) -> None:
         """Ask the service to stop; ``wait`` returns."""

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -268,3 +269,45 @@ def test_a_burst_of_signals_stops_a_service_once(tmp_path):
     text = log.read_text()
     assert text.count("stopping") == 1, text[-2000:]
     assert "stopped counters=" in text
+
+
+def send_to_thread(pid: int, tid: int, signum: int) -> None:
+    """tgkill(2): a signal to one thread of a process, as the kernel may pick any of them."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    syscall_tgkill = {"x86_64": 234, "aarch64": 131}[os.uname().machine]
+    if libc.syscall(syscall_tgkill, pid, tid, signum) != 0:
+        raise OSError(ctypes.get_errno(), "tgkill")
+
+
+@pytest.mark.parametrize("service_name", ["router", "calibration"])
+def test_a_signal_landing_on_a_zenoh_thread_stops_a_waiting_service(tmp_path, service_name):
+    """SIGTERM handed to one of zenoh's threads, not the main one: the main thread, waiting for
+    the stop, still runs the handler (it blocked for ever before and the service never
+    stopped)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log = tmp_path / f"{service_name}.log"
+    router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
+    if service_name == "router":
+        log = tmp_path / "router.log"
+    service = router
+    if service_name == "calibration":
+        service = start_magstep(
+            "calib", "serve", "--store", str(tmp_path / "cal.sqlite"), "--connect", endpoint,
+            log_path=log,
+        )  # fmt: skip
+    try:
+        assert wait_until(lambda: service_name in by_service(status_entries(endpoint)), 60)
+        tasks = Path(f"/proc/{service.pid}/task")
+        others = [int(t.name) for t in tasks.iterdir() if int(t.name) != service.pid]
+        named = {tid: (tasks / str(tid) / "comm").read_text().strip() for tid in others}
+        zenoh_threads = [tid for tid, name in named.items() if name.startswith(("rx-", "net-"))]
+        assert zenoh_threads, named
+        time.sleep(0.5)
+        send_to_thread(service.pid, zenoh_threads[0], signal.SIGTERM)
+        assert service.wait(10) == 0
+    finally:
+        stop_process(service)
+        stop_process(router)
+    assert "signal=SIGTERM stopping" in log.read_text()
