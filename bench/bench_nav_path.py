@@ -45,9 +45,9 @@ def run_device(t, acc, gyr) -> float:
     for imu, mag in prepared:
         if mag is not None:
             device.add_mag(mag)
-        rows = device.add_imu(imu)
-        if rows:
-            device.pose_block(rows)
+        row = device.add_imu(imu)
+        if row is not None:
+            device.pose_payload(row)
     return (time.process_time() - start) / len(t) * 1e6
 
 

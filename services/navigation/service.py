@@ -33,6 +33,7 @@ from common import bulk_decode, keys, messages, placement
 from common.bus import BusSettings, PolledSubscriber
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
+from common.ins.pose_row import PoseEncoder
 from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
 from services.devices import DeviceTable
 from services.membership import LiveInstances
@@ -76,6 +77,7 @@ class DeviceNavigation:
         self._stance = False
         self._onset = False
         self._mag1 = np.full((1, 3), np.nan)
+        self.pose_encoder = PoseEncoder(device)
         self.lock = threading.Lock()
 
     @property
@@ -200,26 +202,9 @@ class DeviceNavigation:
             self.last_t = state.t_device
             self.last_state_t = state.t_device
 
-    def pose_block(self, rows: np.ndarray | list[np.ndarray]) -> messages.PoseBlock:
-        """Kernel output rows as one pose message of this device."""
-        table = rows if isinstance(rows, np.ndarray) else np.vstack(rows)
-        n = len(table)
-        return messages.PoseBlock(
-            device=self.device,
-            t_device=table[:, K.OUT.t],
-            t_host=np.full(n, time.time()),
-            position=table[:, K.OUT.position : K.OUT.position + 3],
-            velocity=table[:, K.OUT.velocity : K.OUT.velocity + 3],
-            quaternion=table[:, K.OUT.quaternion : K.OUT.quaternion + 4],
-            heading=table[:, K.OUT.yaw],
-            position_std=table[:, K.OUT.position_std : K.OUT.position_std + 3],
-            velocity_std=table[:, K.OUT.velocity_std : K.OUT.velocity_std + 3],
-            attitude_std=table[:, K.OUT.attitude_std : K.OUT.attitude_std + 3],
-            heading_std=table[:, K.OUT.attitude_std + 2],
-            stance=table[:, K.OUT.stance] > 0.5,
-            heading_update=table[:, K.OUT.heading_update] > 0.5,
-            mag_aided=self.mag_aided,
-        )
+    def pose_payload(self, row: np.ndarray) -> bytes:
+        """The pose payload of one kernel output row (1, N_OUT), stamped now."""
+        return self.pose_encoder.encode(row[0], time.time(), self.mag_aided)
 
     def details(self) -> dict:
         """Status of this device's filter: mag aiding, restarts, alignment, counters, info."""
@@ -646,7 +631,7 @@ class NavigationService:
             self.service.count("filter_restarts", device.restarts - restarts)
             self.service.log.warning("device=%s filter_restart gap", device.device)
         if row is not None:
-            publisher.put(device.pose_block(row))
+            publisher.put(device.pose_payload(row))
             self.service.count("poses")
         if device.state_due():
             self._publish_state(device)
