@@ -231,9 +231,10 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
     router_endpoint,
 ):
     """One flush of one-sample payloads of two devices (read in bulk), with malformed payloads
-    and two-sample blocks (read one by one) among them: each malformed one is rejected on its
-    key, every good sample is navigated in order, and the filter ends where one fed the good
-    samples alone ends."""
+    and two-sample blocks (read one by one) among them, and one-sample corrected fields for one
+    device: each malformed one is rejected on its key, every good sample is navigated in order
+    and every field paired, and the other device's filter ends where one fed its good samples
+    alone ends."""
     from services.navigation.service import NavigationService
 
     t, acc, gyr = walk_like(2, 400.0)
@@ -243,11 +244,22 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
         service._become_ready()
         alone = Navigator(NavParams(mag=True))
         bad = malformed_payloads()
-        sent = rejected = 0
+        sent = rejected = fields = 0
         i = 0
         while i + 2 <= len(t):
             width = 2 if i % 40 == 0 else 1
             s = slice(i, i + width)
+            if i % 4 == 0 and i >= 64:  # once the first flush made the device
+                field = messages.MagBlock(
+                    device="foot1", t_device=t[i : i + 1], counter=np.array([i]),
+                    t_host=np.array([1.7e9]), magnetic_field=np.array([[20.0, 0.0, -40.0]]),
+                    unit="uT", calibration_version=1,
+                )  # fmt: skip
+                service.on_mag_payload("magstep/dev/foot1/mag/corrected", messages.encode(field))
+                fields += 1
+                if i % 100 == 0:
+                    service.on_mag_payload("magstep/dev/foot1/mag/corrected", bad[0])
+                    rejected += 1
             for dev in ("foot1", "foot2"):
                 block = imu_block(t[s], acc[s], gyr[s], i, dev)
                 service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
@@ -263,8 +275,9 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
         counters = service.service.counters()
         assert counters["imu_samples"] == 2 * sent
         assert counters["rejected"] == rejected
-        for dev in ("foot1", "foot2"):
-            last = service.devices.find(dev)[0].navigator.snapshot()
-            np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
+        assert counters["mag_samples"] == fields
+        assert service.devices.find("foot1")[0].paired == fields
+        last = service.devices.find("foot2")[0].navigator.snapshot()
+        np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
     finally:
         service.service.close()

@@ -281,6 +281,29 @@ def _merged(
     return out
 
 
+def _mag_blocks(items: list[ImuItem], columns: bulk_decode.Columns) -> list[messages.MagBlock]:
+    """Corrected-field items of one device (rows of ``columns``, a device's rows following one
+    another, or decoded blocks) as blocks in order, consecutive rows joined where their fields
+    agree."""
+    out: list[messages.MagBlock] = []
+    k = 0
+    while k < len(items):
+        item = items[k]
+        if type(item) is not int:
+            out.append(item)
+            k += 1
+            continue
+        last = k
+        while last + 1 < len(items) and items[last + 1] == items[last] + 1:
+            last += 1
+        try:
+            out.append(columns.block(item, items[last] + 1))
+        except ValueError:
+            out.extend(columns.block(row, row + 1) for row in items[k : last + 1])
+        k = last + 1
+    return out
+
+
 class Standby:
     """A device another instance navigates: its raw imu payloads of the last HANDOVER_BUFFER_S
     (host clock), undecoded, and when this instance was given it."""
@@ -338,6 +361,7 @@ class NavigationService:
         self._ingest = threading.Lock()
         self._pending: dict[str, list[ImuItem]] = {}
         self._arrived: list[tuple[str, bytes]] = []
+        self._arrived_mag: dict[str, list[tuple[str, bytes]]] = {}
         self._columns: bulk_decode.Columns | None = None
         self._key_devices: dict[str, str] = {}
         self._mag: PolledSubscriber | None = None
@@ -551,47 +575,75 @@ class NavigationService:
         if self._navigates(dev, payload):
             self._pending.setdefault(dev, []).append(block)
 
-    def _route_arrived(self) -> None:
-        """Route the payloads that came since the last flush: those of devices navigated here
-        decoded in one bulk pass (common.bulk_decode), in device order, any it leaves decoded
-        one by one, and queued per device in arrival order; a payload that fails is rejected
-        on its key."""
-        arrived, self._arrived = self._arrived, []
-        if not arrived:
-            return
-        by_device: dict[str, list[tuple[str, bytes]]] = {}
+    def _key_device(self, key: str) -> str | None:
+        """The device of a key (remembered for the keys of up to OWNER_CACHE_PER_DEVICE times
+        ``max_devices`` devices); None, with the payload rejected, for a key of no device."""
         names = self._key_devices
-        for key, payload in arrived:
-            dev = names.get(key)
-            if dev is None:
-                try:
-                    dev = self._device_name(key)
-                except ValueError as exc:
-                    self.service.reject(key, exc)
-                    continue
-                if len(names) < OWNER_CACHE_PER_DEVICE * self.service.limits.max_devices:
-                    names[key] = dev
-            if self._navigates(dev, payload):
-                by_device.setdefault(dev, []).append((key, payload))
-        if not by_device:
-            return
-        routed = [entry for entries in by_device.values() for entry in entries]
-        columns = self._columns = bulk_decode.decode_columns([p for _, p in routed], "imu")
+        dev = names.get(key)
+        if dev is None:
+            try:
+                dev = self._device_name(key)
+            except ValueError as exc:
+                self.service.reject(key, exc)
+                return None
+            if len(names) < OWNER_CACHE_PER_DEVICE * self.service.limits.max_devices:
+                names[key] = dev
+        return dev
+
+    def _decode_by_device(
+        self, kind: str, by_device: dict[str, list[tuple[str, bytes]]]
+    ) -> tuple[bulk_decode.Columns, dict[str, list[ImuItem]]]:
+        """The payloads of each device, in one bulk pass in device order (common.bulk_decode):
+        per device, the row of each payload read there and the decoded block of any other one
+        (decoded and checked one by one; one that fails is rejected on its key)."""
+        entries = [payload for payloads in by_device.values() for _, payload in payloads]
+        columns = bulk_decode.decode_columns(entries, kind)
         accepted = columns.accepted.tolist()
+        items: dict[str, list[ImuItem]] = {}
         row = 0
-        for dev, entries in by_device.items():
-            items = self._pending.setdefault(dev, [])
-            for key, payload in entries:
+        for dev, payloads in by_device.items():
+            mine = items[dev] = []
+            for key, payload in payloads:
                 if accepted[row]:
-                    items.append(row)
+                    mine.append(row)
                 else:
                     try:
-                        block = messages.decode(payload, "imu")
+                        block = messages.decode(payload, kind)
                         check_message(block, self.service.limits)
-                        items.append(block)
+                        mine.append(block)
                     except messages.PayloadError as exc:
                         self.service.reject(key, exc)
                 row += 1
+        return columns, items
+
+    def _route_arrived(self) -> None:
+        """Route the imu payloads that came since the last flush: those of devices navigated
+        here decoded together (``_decode_by_device``) and queued per device in arrival order."""
+        arrived, self._arrived = self._arrived, []
+        by_device: dict[str, list[tuple[str, bytes]]] = {}
+        for key, payload in arrived:
+            dev = self._key_device(key)
+            if dev is not None and self._navigates(dev, payload):
+                by_device.setdefault(dev, []).append((key, payload))
+        if by_device:
+            self._columns, items = self._decode_by_device("imu", by_device)
+            for dev, mine in items.items():
+                self._pending.setdefault(dev, []).extend(mine)
+
+    def _pair_arrived_mag(self) -> None:
+        """Hand the corrected fields that came since the last flush to their devices' filters,
+        decoded together; consecutive rows of a device as one block."""
+        arrived, self._arrived_mag = self._arrived_mag, {}
+        if not arrived:
+            return
+        columns, items = self._decode_by_device("mag", arrived)
+        for dev, mine in items.items():
+            entry = self.devices.find(dev)
+            if entry is None:
+                continue
+            for block in _mag_blocks(mine, columns):
+                entry[0].add_mag(block)
+                self.service.count("mag_samples", len(block))
 
     def flush_imu(self) -> None:
         """Navigate the payloads that came since the last flush (what the imu subscription took
@@ -602,6 +654,7 @@ class NavigationService:
         with self._flushing:
             if self._mag is not None:
                 self._mag.drain()
+            self._pair_arrived_mag()
             self._route_arrived()
             self._navigate_pending()
 
@@ -637,10 +690,14 @@ class NavigationService:
             self._publish_state(device)
 
     def on_mag_payload(self, key: str, payload: bytes) -> None:
-        """A corrected magnetometer payload: decoded and paired when this instance navigates
-        its device, else dropped undecoded."""
+        """A corrected magnetometer payload: kept for pairing at the next flush when this
+        instance navigates its device, else dropped undecoded; before the kernel is ready,
+        decoded and kept in arrival order."""
         check_size("mag", len(payload), self.service.limits)
-        if self.ready.is_set() and self.owner(self._device_name(key)) != self.instance:
+        if self.ready.is_set():
+            dev = self._key_device(key)
+            if dev is not None and self.owner(dev) == self.instance:
+                self._arrived_mag.setdefault(dev, []).append((key, payload))
             return
         block = messages.decode(payload, "mag")
         check_message(block, self.service.limits)
