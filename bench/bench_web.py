@@ -178,23 +178,9 @@ class Browser:
     (``magstepView.latency``, app.js)."""
 
     def __init__(self, url: str) -> None:
-        import shutil
+        from services.web.headless import open_browser
 
-        from selenium import webdriver
-        from selenium.webdriver.chrome.options import Options
-        from selenium.webdriver.chrome.service import Service as DriverService
-
-        chromium = shutil.which("chromium") or shutil.which("chromium-browser")
-        driver = shutil.which("chromedriver")
-        if not (chromium and driver):
-            raise RuntimeError("chromium and chromedriver are not installed")
-        options = Options()
-        options.binary_location = chromium
-        for flag in ("--headless=new", "--no-sandbox", "--disable-gpu",
-                     "--disable-dev-shm-usage", "--window-size=1600,820"):  # fmt: skip
-            options.add_argument(flag)
-        self.driver = webdriver.Chrome(service=DriverService(driver), options=options)
-        self.driver.set_page_load_timeout(60)
+        self.driver = open_browser()
         self.driver.get(url)
 
     def latency(self) -> dict[str, list[float]]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import pathlib
-import shutil
 import signal
 import time
 
@@ -26,18 +25,17 @@ from conftest import (
 from test_web import http_ok
 
 from services.calibration.store import CalibrationStore
+from services.web import headless
 
 pytestmark = pytest.mark.e2e
 
 DEV = "077005A1"
 TOKEN = "browser-test-token"
 OUTPUT = PROJECT_ROOT / "tests" / "output"
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMEDRIVER = shutil.which("chromedriver")
 
 
 def _need_browser() -> None:
-    if CHROMIUM and CHROMEDRIVER:
+    if headless.available():
         return
     reason = "chromium and chromedriver are not installed (.ci/run installs them)"
     if os.environ.get("CI", "").lower() == "true":
@@ -78,20 +76,7 @@ def system(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser(system):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.options import Options
-    from selenium.webdriver.chrome.service import Service
-
-    options = Options()
-    options.binary_location = CHROMIUM
-    for flag in (
-        "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-        "--window-size=1600,820",
-    ):  # fmt: skip
-        options.add_argument(flag)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
-    driver.set_page_load_timeout(60)
+    driver = headless.open_browser(console_log=True)
     try:
         yield driver
     finally:
