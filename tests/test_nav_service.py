@@ -281,3 +281,35 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
     finally:
         service.service.close()
+
+
+def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples(
+    router_endpoint,
+):
+    """In one flush, the payloads of a device over ``max_devices`` are each rejected on its
+    key; those of the devices within the limit that came in the same flush are all navigated
+    (a refusal of the table used to end the flush, and the batch with it)."""
+    from common.limits import Limits
+    from services.navigation.service import NavigationService
+
+    t, acc, gyr = walk_like(1, 400.0)
+    service = NavigationService(
+        NavParams(), bus.BusSettings(connect=(router_endpoint,)), limits=Limits(max_devices=2)
+    )
+    service.service.start()
+    try:
+        service._become_ready()
+        n = 200
+        for i in range(n):
+            s = slice(i, i + 1)
+            for dev in ("foot1", "foot2", "intruder"):
+                block = imu_block(t[s], acc[s], gyr[s], i, dev)
+                service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
+            if i % 50 == 49:
+                service.flush_imu()
+        counters = service.service.counters()
+        assert counters["imu_samples"] == 2 * n
+        assert counters["rejected"] == n
+        assert sorted(name for name, _ in service.devices.items()) == ["foot1", "foot2"]
+    finally:
+        service.service.close()

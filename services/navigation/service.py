@@ -618,12 +618,20 @@ class NavigationService:
 
     def _route_arrived(self) -> None:
         """Route the imu payloads that came since the last flush: those of devices navigated
-        here decoded together (``_decode_by_device``) and queued per device in arrival order."""
+        here decoded together (``_decode_by_device``) and queued per device in arrival order;
+        one of a device beyond ``limits.max_devices`` is rejected on its key."""
         arrived, self._arrived = self._arrived, []
         by_device: dict[str, list[tuple[str, bytes]]] = {}
         for key, payload in arrived:
             dev = self._key_device(key)
-            if dev is not None and self._navigates(dev, payload):
+            if dev is None:
+                continue
+            try:
+                navigated = self._navigates(dev, payload)
+            except messages.PayloadError as exc:
+                self.service.reject(key, exc)
+                continue
+            if navigated:
                 by_device.setdefault(dev, []).append((key, payload))
         if by_device:
             self._columns, items = self._decode_by_device("imu", by_device)
