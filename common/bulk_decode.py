@@ -22,7 +22,7 @@ import numba
 import numpy as np
 
 from common import messages
-from common.limits import PHYSICAL_RANGE
+from common.limits import DEFAULT_LIMITS, PHYSICAL_RANGE, Limits, check_message
 
 KINDS = ("imu", "mag")
 """The block kinds read here: their fields are strings, integers and float columns."""
@@ -428,3 +428,50 @@ def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
     )
     patterns = flags[:, 1:] @ table.pattern_bits
     return Columns(kind, flags, floats, ints, buffer, patterns)
+
+
+def decode_blocks(
+    entries: Sequence[tuple[str, bytes]], kind: str, limits: Limits = DEFAULT_LIMITS
+) -> tuple[list[tuple[str, messages.Message]], list[tuple[str, messages.PayloadError]]]:
+    """The payloads of ``entries`` ((key, payload) in arrival order) as blocks per key, in the
+    order of each key's first payload: one bulk pass (``decode_columns``), a key's consecutive
+    accepted payloads joined into one block where ``limits.check_message`` takes the join
+    (else one block each), any other payload decoded and checked alone. Also the payloads
+    refused, each with its key and the reason."""
+    by_key: dict[str, list[bytes]] = {}
+    for key, payload in entries:
+        by_key.setdefault(key, []).append(payload)
+    columns = decode_columns([p for payloads in by_key.values() for p in payloads], kind)
+    accepted = columns.accepted.tolist()
+    blocks: list[tuple[str, messages.Message]] = []
+    refused: list[tuple[str, messages.PayloadError]] = []
+    row = 0
+    for key, payloads in by_key.items():
+        run = row
+        for payload in payloads:
+            if not accepted[row]:
+                blocks.extend((key, block) for block in _joined(columns, run, row, limits))
+                run = row + 1
+                try:
+                    block = messages.decode(payload, kind)
+                    check_message(block, limits)
+                    blocks.append((key, block))
+                except messages.PayloadError as exc:
+                    refused.append((key, exc))
+            row += 1
+        blocks.extend((key, block) for block in _joined(columns, run, row, limits))
+    return blocks, refused
+
+
+def _joined(columns: Columns, start: int, stop: int, limits: Limits) -> list[messages.Message]:
+    """Accepted rows start..stop - 1 as one block, or one block each when they do not join."""
+    if stop <= start:
+        return []
+    if stop - start > 1:
+        try:
+            block = columns.block(start, stop)
+            check_message(block, limits)
+            return [block]
+        except (messages.PayloadError, ValueError):
+            pass
+    return [columns.block(row, row + 1) for row in range(start, stop)]

@@ -213,3 +213,23 @@ def test_every_truncation_and_random_corruption_of_real_payloads():
         if accepted[row]:
             assert want is not None, payload
             assert_same_block(columns.block(row, row + 1), want)
+
+
+def test_blocks_per_key_join_runs_and_keep_refusals_and_order():
+    """Per key in arrival order: consecutive samples joined, a refused payload splitting the
+    run, a multi-sample payload decoded alone, samples whose join check_message refuses (a
+    counter going back) kept one block each."""
+    a, b = "ns/dev/a/mag/raw", "ns/dev/b/mag/raw"
+    entries = [
+        (a, corrected_mag(counter=[1])), (b, corrected_mag(counter=[5])),
+        (a, corrected_mag(counter=[2])), (a, b"\xc1"),
+        (a, corrected_mag(counter=[3])), (b, corrected_mag(counter=[4])),
+        (a, corrected_mag(n=2, counter=[4, 5], t_device=[1.0, 1.1], t_host=[1.0, 1.0],
+                          magnetic_field=[[1.0, 2.0, 3.0]] * 2)),
+    ]  # fmt: skip
+    blocks, refused = bulk_decode.decode_blocks(entries, "mag")
+    assert [(key, block.counter.tolist()) for key, block in blocks] == [
+        (a, [1, 2]), (a, [3]), (a, [4, 5]), (b, [5]), (b, [4]),
+    ]  # fmt: skip
+    assert [key for key, _ in refused] == [a]
+    assert isinstance(refused[0][1], messages.PayloadError)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import bus, keys, messages, placement
+from common import bulk_decode, bus, keys, messages, placement
 from common.bus import BusSettings
 from common.calibration import CalibrationRefused, calibrate
 from common.calibration.calibrate import SESSION_METHODS, Calibration
@@ -228,6 +228,7 @@ class CalibrationService:
         self.in_use = InUseHook(self, field, in_use) if in_use is not None else None
         self._store_checked = -float("inf")
         self._imu_subscriptions: dict[str, Any] = {}
+        self._arrived_mag: list[tuple[str, bytes]] = []
         self.instance = self.service.instance
         self.instances: set[str] = {self.instance}
         self._owners: dict[str, str | None] = {}
@@ -352,6 +353,27 @@ class CalibrationService:
         return fit
 
     # data path --------------------------------------------------------------------------------
+    def on_mag_payload(self, key: str, payload: bytes) -> None:
+        """A mag/raw payload, kept for the next ``flush_mag``."""
+        check_size("mag", len(payload), self.service.limits)
+        self._arrived_mag.append((key, payload))
+
+    def flush_mag(self) -> None:
+        """Take the mag/raw payloads the subscription took off its channel at once: decoded
+        together (common.bulk_decode.decode_blocks, a device's samples joined into one block),
+        each block through ``on_mag``; a payload or block that fails is rejected on its key."""
+        arrived, self._arrived_mag = self._arrived_mag, []
+        if not arrived:
+            return
+        blocks, refused = bulk_decode.decode_blocks(arrived, "mag", self.service.limits)
+        for key, exc in refused:
+            self.service.reject(key, exc)
+        for key, block in blocks:
+            try:
+                self.on_mag(key, block)
+            except (messages.PayloadError, ValueError) as exc:
+                self.service.reject(key, exc)
+
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """A mag/raw block: into the session if one is collecting, corrected if a fit is active."""
         parsed = keys.parse_device_key(self.ns, key)
@@ -686,7 +708,11 @@ class CalibrationService:
             self._membership.start()
             self.adopt_sessions()
             service.subscribe(
-                keys.all_devices(self.ns, "mag/raw"), self.on_mag, kind="mag", admit=self.admit
+                keys.all_devices(self.ns, "mag/raw"),
+                self.on_mag_payload,
+                kind=None,
+                admit=self.admit,
+                flush=self.flush_mag,
             )
             if self.in_use is not None:
                 service.subscribe(keys.all_devices(self.ns, "imu"), self.on_imu_payload, kind=None)

@@ -281,29 +281,6 @@ def _merged(
     return out
 
 
-def _mag_blocks(items: list[ImuItem], columns: bulk_decode.Columns) -> list[messages.MagBlock]:
-    """Corrected-field items of one device (rows of ``columns``, a device's rows following one
-    another, or decoded blocks) as blocks in order, consecutive rows joined where their fields
-    agree."""
-    out: list[messages.MagBlock] = []
-    k = 0
-    while k < len(items):
-        item = items[k]
-        if type(item) is not int:
-            out.append(item)
-            k += 1
-            continue
-        last = k
-        while last + 1 < len(items) and items[last + 1] == items[last] + 1:
-            last += 1
-        try:
-            out.append(columns.block(item, items[last] + 1))
-        except ValueError:
-            out.extend(columns.block(row, row + 1) for row in items[k : last + 1])
-        k = last + 1
-    return out
-
-
 class Standby:
     """A device another instance navigates: its raw imu payloads of the last HANDOVER_BUFFER_S
     (host clock), undecoded, and when this instance was given it."""
@@ -361,7 +338,7 @@ class NavigationService:
         self._ingest = threading.Lock()
         self._pending: dict[str, list[ImuItem]] = {}
         self._arrived: list[tuple[str, bytes]] = []
-        self._arrived_mag: dict[str, list[tuple[str, bytes]]] = {}
+        self._arrived_mag: list[tuple[str, bytes]] = []
         self._columns: bulk_decode.Columns | None = None
         self._key_devices: dict[str, str] = {}
         self._mag: PolledSubscriber | None = None
@@ -640,16 +617,17 @@ class NavigationService:
 
     def _pair_arrived_mag(self) -> None:
         """Hand the corrected fields that came since the last flush to their devices' filters,
-        decoded together; consecutive rows of a device as one block."""
-        arrived, self._arrived_mag = self._arrived_mag, {}
+        decoded together (common.bulk_decode.decode_blocks); one that fails is rejected on its
+        key."""
+        arrived, self._arrived_mag = self._arrived_mag, []
         if not arrived:
             return
-        columns, items = self._decode_by_device("mag", arrived)
-        for dev, mine in items.items():
-            entry = self.devices.find(dev)
-            if entry is None:
-                continue
-            for block in _mag_blocks(mine, columns):
+        blocks, refused = bulk_decode.decode_blocks(arrived, "mag", self.service.limits)
+        for key, exc in refused:
+            self.service.reject(key, exc)
+        for key, block in blocks:
+            entry = self.devices.find(self._device_name(key))
+            if entry is not None:
                 entry[0].add_mag(block)
                 self.service.count("mag_samples", len(block))
 
@@ -705,7 +683,7 @@ class NavigationService:
         if self.ready.is_set():
             dev = self._key_device(key)
             if dev is not None and self.owner(dev) == self.instance:
-                self._arrived_mag.setdefault(dev, []).append((key, payload))
+                self._arrived_mag.append((key, payload))
             return
         block = messages.decode(payload, "mag")
         check_message(block, self.service.limits)
