@@ -23,7 +23,7 @@ from typing import Any
 
 import zenoh
 
-from common import backfill, bus, keys, messages
+from common import backfill, bulk_decode, bus, keys, messages
 from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
 
 log = logging.getLogger("magstep.runtime")
@@ -423,6 +423,18 @@ class Service:
             self.reject(str(sample.key_expr), exc)
 
         return on_sample, on_error
+
+    def blocks_of(
+        self, arrived: list[tuple[str, bytes]], kind: str
+    ) -> list[tuple[str, messages.Message]]:
+        """Payloads (key, payload) taken off the bus in one batch as blocks per key
+        (common.bulk_decode.decode_blocks), the refused ones rejected on their keys."""
+        if not arrived:
+            return []
+        blocks, refused = bulk_decode.decode_blocks(arrived, kind, self.limits)
+        for key, exc in refused:
+            self.reject(key, exc)
+        return blocks
 
     def reject(self, key: str, exc: BaseException, payloads: int = 1) -> None:
         """Count ``payloads`` refused on ``key``: a PayloadError or ValueError by its reason,

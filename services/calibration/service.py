@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import bulk_decode, bus, keys, messages, placement
+from common import bus, keys, messages, placement
 from common.bus import BusSettings
 from common.calibration import CalibrationRefused, calibrate
 from common.calibration.calibrate import SESSION_METHODS, Calibration
@@ -363,12 +363,7 @@ class CalibrationService:
         together (common.bulk_decode.decode_blocks, a device's samples joined into one block),
         each block through ``on_mag``; a payload or block that fails is rejected on its key."""
         arrived, self._arrived_mag = self._arrived_mag, []
-        if not arrived:
-            return
-        blocks, refused = bulk_decode.decode_blocks(arrived, "mag", self.service.limits)
-        for key, exc in refused:
-            self.service.reject(key, exc)
-        for key, block in blocks:
+        for key, block in self.service.blocks_of(arrived, "mag"):
             try:
                 self.on_mag(key, block)
             except (messages.PayloadError, ValueError) as exc:

@@ -620,12 +620,7 @@ class NavigationService:
         decoded together (common.bulk_decode.decode_blocks); one that fails is rejected on its
         key."""
         arrived, self._arrived_mag = self._arrived_mag, []
-        if not arrived:
-            return
-        blocks, refused = bulk_decode.decode_blocks(arrived, "mag", self.service.limits)
-        for key, exc in refused:
-            self.service.reject(key, exc)
-        for key, block in blocks:
+        for key, block in self.service.blocks_of(arrived, "mag"):
             entry = self.devices.find(self._device_name(key))
             if entry is not None:
                 entry[0].add_mag(block)
