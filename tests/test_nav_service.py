@@ -81,6 +81,21 @@ def navigation_service(tmp_path) -> Iterator[tuple[str, subprocess.Popen]]:
                 proc.wait(10)
 
 
+@contextlib.contextmanager
+def ready_navigation(endpoint: str, **settings) -> Iterator:
+    """A NavigationService in this process on ``endpoint``, its kernel ready (its handlers are
+    called directly); closed at the end."""
+    from services.navigation.service import NavigationService
+
+    service = NavigationService(NavParams(), bus.BusSettings(connect=(endpoint,)), **settings)
+    service.service.start()
+    try:
+        service._become_ready()
+        yield service
+    finally:
+        service.service.close()
+
+
 def test_service_navigates_published_walk(tmp_path):
     t, acc, gyr = walk_like(n_steps=5)
     received = Poses()
@@ -193,14 +208,9 @@ def test_blocks_taken_at_once_are_navigated_together_with_one_pose(router_endpoi
     joined into blocks of one pose interval (10 ms: four samples at 400 Hz), each with its pose
     (of its newest sample), as many poses as sample by sample; the filter ends where one fed
     sample by sample ends."""
-    from services.navigation.service import NavigationService
-
     t, acc, gyr = walk_like(4, 400.0)
     poses = Poses()
-    service = NavigationService(NavParams(), bus.BusSettings(connect=(router_endpoint,)))
-    service.service.start()
-    try:
-        service._become_ready()
+    with ready_navigation(router_endpoint) as service:
         session = service.service.session
         session.declare_subscriber("magstep/dev/*/pose", poses.on_sample)
         alone = Navigator(NavParams(mag=True))
@@ -223,8 +233,6 @@ def test_blocks_taken_at_once_are_navigated_together_with_one_pose(router_endpoi
         assert {len(p) for p in poses.blocks} == {1}
         last = service.devices.find("foot1")[0].navigator.snapshot()
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
-    finally:
-        service.service.close()
 
 
 def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_the_rest(
@@ -235,13 +243,8 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
     device: each malformed one is rejected on its key, every good sample is navigated in order
     and every field paired, and the other device's filter ends where one fed its good samples
     alone ends."""
-    from services.navigation.service import NavigationService
-
     t, acc, gyr = walk_like(2, 400.0)
-    service = NavigationService(NavParams(), bus.BusSettings(connect=(router_endpoint,)))
-    service.service.start()
-    try:
-        service._become_ready()
+    with ready_navigation(router_endpoint) as service:
         alone = Navigator(NavParams(mag=True))
         bad = malformed_payloads()
         sent = rejected = fields = 0
@@ -279,8 +282,6 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
         assert service.devices.find("foot1")[0].paired == fields
         last = service.devices.find("foot2")[0].navigator.snapshot()
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
-    finally:
-        service.service.close()
 
 
 def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples(
@@ -290,15 +291,9 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
     key; those of the devices within the limit that came in the same flush are all navigated
     (a refusal of the table used to end the flush, and the batch with it)."""
     from common.limits import Limits
-    from services.navigation.service import NavigationService
 
     t, acc, gyr = walk_like(1, 400.0)
-    service = NavigationService(
-        NavParams(), bus.BusSettings(connect=(router_endpoint,)), limits=Limits(max_devices=2)
-    )
-    service.service.start()
-    try:
-        service._become_ready()
+    with ready_navigation(router_endpoint, limits=Limits(max_devices=2)) as service:
         n = 200
         for i in range(n):
             s = slice(i, i + 1)
@@ -311,5 +306,3 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
         assert counters["imu_samples"] == 2 * n
         assert counters["rejected"] == n
         assert sorted(name for name, _ in service.devices.items()) == ["foot1", "foot2"]
-    finally:
-        service.service.close()
