@@ -430,34 +430,53 @@ def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
     return Columns(kind, flags, floats, ints, buffer, patterns)
 
 
+def decode_each(
+    payloads: Sequence[bytes], kind: str, limits: Limits = DEFAULT_LIMITS
+) -> tuple[Columns, list[int | messages.Message | messages.PayloadError]]:
+    """Every payload read: one bulk pass (``decode_columns``) and, per payload, its row there
+    when accepted, else its block decoded and checked alone (``messages.decode``,
+    ``limits.check_message``), else the reason it was refused."""
+    columns = decode_columns(payloads, kind)
+    results: list[int | messages.Message | messages.PayloadError] = []
+    for row, (payload, accepted) in enumerate(
+        zip(payloads, columns.accepted.tolist(), strict=True)
+    ):
+        if accepted:
+            results.append(row)
+            continue
+        try:
+            block = messages.decode(payload, kind)
+            check_message(block, limits)
+            results.append(block)
+        except messages.PayloadError as exc:
+            results.append(exc)
+    return columns, results
+
+
 def decode_blocks(
     entries: Sequence[tuple[str, bytes]], kind: str, limits: Limits = DEFAULT_LIMITS
 ) -> tuple[list[tuple[str, messages.Message]], list[tuple[str, messages.PayloadError]]]:
     """The payloads of ``entries`` ((key, payload) in arrival order) as blocks per key, in the
-    order of each key's first payload: one bulk pass (``decode_columns``), a key's consecutive
-    accepted payloads joined into one block where ``limits.check_message`` takes the join
-    (else one block each), any other payload decoded and checked alone. Also the payloads
-    refused, each with its key and the reason."""
+    order of each key's first payload (``decode_each``): a key's consecutive rows joined into
+    one block where ``limits.check_message`` takes the join (else one block each). Also the
+    payloads refused, each with its key and the reason."""
     by_key: dict[str, list[bytes]] = {}
     for key, payload in entries:
         by_key.setdefault(key, []).append(payload)
-    columns = decode_columns([p for payloads in by_key.values() for p in payloads], kind)
-    accepted = columns.accepted.tolist()
+    columns, results = decode_each([p for ps in by_key.values() for p in ps], kind, limits)
     blocks: list[tuple[str, messages.Message]] = []
     refused: list[tuple[str, messages.PayloadError]] = []
     row = 0
     for key, payloads in by_key.items():
         run = row
-        for payload in payloads:
-            if not accepted[row]:
+        for result in results[row : row + len(payloads)]:
+            if type(result) is not int:
                 blocks.extend((key, block) for block in _joined(columns, run, row, limits))
                 run = row + 1
-                try:
-                    block = messages.decode(payload, kind)
-                    check_message(block, limits)
-                    blocks.append((key, block))
-                except messages.PayloadError as exc:
-                    refused.append((key, exc))
+                if isinstance(result, messages.PayloadError):
+                    refused.append((key, result))
+                else:
+                    blocks.append((key, result))
             row += 1
         blocks.extend((key, block) for block in _joined(columns, run, row, limits))
     return blocks, refused

@@ -568,28 +568,23 @@ class NavigationService:
         return dev
 
     def _decode_by_device(
-        self, kind: str, by_device: dict[str, list[tuple[str, bytes]]]
+        self, by_device: dict[str, list[tuple[str, bytes]]]
     ) -> tuple[bulk_decode.Columns, dict[str, list[ImuItem]]]:
-        """The payloads of each device, in one bulk pass in device order (common.bulk_decode):
-        per device, the row of each payload read there and the decoded block of any other one
-        (decoded and checked one by one; one that fails is rejected on its key)."""
+        """The imu payloads of each device, in one bulk pass in device order
+        (common.bulk_decode.decode_each): per device, the row of each payload read there and
+        the decoded block of any other one; one that fails is rejected on its key."""
         entries = [payload for payloads in by_device.values() for _, payload in payloads]
-        columns = bulk_decode.decode_columns(entries, kind)
-        accepted = columns.accepted.tolist()
+        columns, results = bulk_decode.decode_each(entries, "imu", self.service.limits)
         items: dict[str, list[ImuItem]] = {}
         row = 0
         for dev, payloads in by_device.items():
             mine = items[dev] = []
-            for key, payload in payloads:
-                if accepted[row]:
-                    mine.append(row)
+            for key, _ in payloads:
+                result = results[row]
+                if isinstance(result, messages.PayloadError):
+                    self.service.reject(key, result)
                 else:
-                    try:
-                        block = messages.decode(payload, kind)
-                        check_message(block, self.service.limits)
-                        mine.append(block)
-                    except messages.PayloadError as exc:
-                        self.service.reject(key, exc)
+                    mine.append(result)
                 row += 1
         return columns, items
 
@@ -611,7 +606,7 @@ class NavigationService:
             if navigated:
                 by_device.setdefault(dev, []).append((key, payload))
         if by_device:
-            self._columns, items = self._decode_by_device("imu", by_device)
+            self._columns, items = self._decode_by_device(by_device)
             for dev, mine in items.items():
                 self._pending.setdefault(dev, []).extend(mine)
 
@@ -621,7 +616,8 @@ class NavigationService:
         key."""
         arrived, self._arrived_mag = self._arrived_mag, []
         for key, block in self.service.blocks_of(arrived, "mag"):
-            entry = self.devices.find(self._device_name(key))
+            dev = self._key_device(key)
+            entry = self.devices.find(dev) if dev is not None else None
             if entry is not None:
                 entry[0].add_mag(block)
                 self.service.count("mag_samples", len(block))
