@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -331,6 +331,7 @@ class Columns:
     buffer: bytes
     patterns: np.ndarray
     """Per payload, which fields it carries, as the bits of one integer."""
+    _contiguous: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def accepted(self) -> np.ndarray:
@@ -349,6 +350,14 @@ class Columns:
         store = self.floats if key[KEY_FLOAT] else self.ints
         first, width = int(key[KEY_SLOT]), int(key[KEY_WIDTH])
         return store[:, first] if width == 0 else store[:, first : first + width]
+
+    def contiguous(self, name: str) -> np.ndarray:
+        """``column(name)`` as a C-contiguous array, made once: a run of rows of it is a
+        C-contiguous slice."""
+        array = self._contiguous.get(name)
+        if array is None:
+            array = self._contiguous[name] = np.ascontiguousarray(self.column(name))
+        return array
 
     def has(self, name: str) -> np.ndarray:
         """Per payload, whether it carries field ``name``."""

@@ -306,3 +306,16 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
         assert counters["imu_samples"] == 2 * n
         assert counters["rejected"] == n
         assert sorted(name for name, _ in service.devices.items()) == ["foot1", "foot2"]
+
+
+def test_row_runs_split_at_missing_rows_clock_jumps_and_the_pose_span():
+    from services.navigation.service import _row_runs
+
+    t = np.array([0.0, 0.0025, 0.005, 0.0075, 0.01, 0.0125, 5.0, 5.0025, 0.0, 0.0])
+    assert _row_runs([4], t, 2.0, 1.0) == [(4, 5)]
+    # row 2 was refused: rows 1 and 3 are not joined
+    assert _row_runs([0, 1, 3, 4], t, 2.0, 1.0) == [(0, 2), (3, 5)]
+    # a device-clock jump over the restart gap starts a run of its own
+    assert _row_runs([4, 5, 6, 7], t, 2.0, 10.0) == [(4, 6), (6, 8)]
+    # runs span less than the pose interval of device time
+    assert _row_runs([0, 1, 2, 3, 4, 5], t, 2.0, 0.006) == [(0, 3), (3, 6)]

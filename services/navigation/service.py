@@ -21,6 +21,7 @@ that device's filter.
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections import deque
@@ -116,19 +117,26 @@ class DeviceNavigation:
         return mag
 
     def add_imu(self, block: messages.ImuBlock) -> np.ndarray | None:
-        """Run the block through the filter; the causal pose row of its newest sample when one is
-        due (rate limit, stance onset or heading update), else None.
+        """``add_samples`` of a block's columns."""
+        return self.add_samples(block.t_device, block.acc, block.gyr, block.counter)
+
+    def add_samples(
+        self, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
+    ) -> np.ndarray | None:
+        """Run samples through the filter (device time t (n,) s, acc (n, 3) m/s², gyr (n, 3)
+        rad/s, float64 and C-contiguous; packet counters (n,)); the causal pose row of the
+        newest sample when one is due (rate limit, stance onset or heading update), else None.
 
         A device-time gap over restart_gap_s (or a step back over 1 s) restarts the filter at the
         sample after it.
         """
         with self.lock:
-            t = block.t_device
             last = self.last_t
-            if len(t) == 1:
+            n = len(t)
+            if n == 1:
                 step = t.item() - last
                 breaks = (
-                    [0] if np.isfinite(last) and (step > self.restart_gap_s or step < -1.0) else []
+                    [0] if last != -math.inf and (step > self.restart_gap_s or step < -1.0) else []
                 )
             else:
                 previous = np.concatenate(([last], t[:-1]))
@@ -137,10 +145,10 @@ class DeviceNavigation:
                     np.isfinite(previous) & ((step > self.restart_gap_s) | (step < -1.0))
                 ).tolist()
             start = 0
-            for cut in (*breaks, len(t)):
+            for cut in (*breaks, n):
                 if cut > start:
-                    self._push(block, start, cut)
-                if cut < len(t):
+                    self._push(t, acc, gyr, counter, start, cut)
+                if cut < n:
                     self.navigator.finish_rows()
                     self.navigator.reset()
                     self.restarts += 1
@@ -158,13 +166,18 @@ class DeviceNavigation:
             self.last_published_t = self.last_t
             return row
 
-    def _push(self, block: messages.ImuBlock, start: int, stop: int) -> None:
-        if start == 0 and stop == len(block.t_device):
-            t, acc, gyr, counter = block.t_device, block.acc, block.gyr, block.counter
-        else:
+    def _push(
+        self,
+        t: np.ndarray,
+        acc: np.ndarray,
+        gyr: np.ndarray,
+        counter: np.ndarray,
+        start: int,
+        stop: int,
+    ) -> None:
+        if start or stop != len(t):
             t, acc, gyr, counter = (
-                np.ascontiguousarray(column[start:stop])
-                for column in (block.t_device, block.acc, block.gyr, block.counter)
+                np.ascontiguousarray(column[start:stop]) for column in (t, acc, gyr, counter)
             )
         out = self.navigator.push_columns(t, acc, gyr, self._pair(counter))
         if len(out) == 1:
@@ -279,6 +292,27 @@ def _merged(
         except (TypeError, ValueError):
             out.extend((block(items[i]), 1) for i in group)
     return out
+
+
+def _row_runs(
+    rows: list[int], t: np.ndarray, restart_gap_s: float, span_s: float
+) -> list[tuple[int, int]]:
+    """A device's rows of a bulk decode (ascending) as runs ``start``..``stop - 1`` of
+    consecutive rows, grouped as ``_groups`` groups samples (device time ``t`` per row)."""
+    if len(rows) == 1:
+        return [(rows[0], rows[0] + 1)]
+    times = t[rows].tolist()
+    runs: list[tuple[int, int]] = []
+    for group in _groups([(x, x) for x in times], restart_gap_s, span_s):
+        start = previous = rows[group[0]]
+        for i in group[1:]:
+            row = rows[i]
+            if row != previous + 1:
+                runs.append((start, previous + 1))
+                start = row
+            previous = row
+        runs.append((start, previous + 1))
+    return runs
 
 
 class Standby:
@@ -638,25 +672,48 @@ class NavigationService:
     def _navigate_pending(self) -> None:
         pending, self._pending = self._pending, {}
         columns, self._columns = self._columns, None
+        samples = (
+            tuple(columns.contiguous(name) for name in ("t_device", "acc", "gyr", "counter"))
+            if columns is not None
+            else None
+        )
         for dev, items in pending.items():
+            if samples is not None and all(type(item) is int for item in items):
+                self._navigate_rows(dev, items, samples)
+                continue
             for block, payloads in _merged(
                 items, columns, self.restart_gap_s, self._pose_interval_s
             ):
                 try:
-                    self._navigate(dev, block)
+                    self._navigate(dev, block.t_device, block.acc, block.gyr, block.counter)
                 except (messages.PayloadError, ValueError) as exc:
                     self.service.reject(keys.imu(self.service.namespace, dev), exc, payloads)
 
+    def _navigate_rows(self, dev: str, rows: list[int], samples: tuple[np.ndarray, ...]) -> None:
+        """A device's samples that are all rows of the flush's bulk decode, navigated from
+        slices of its columns ``samples`` (t_device, acc, gyr, counter; ``_row_runs``), without
+        making blocks."""
+        t, acc, gyr, counter = samples
+        for start, stop in _row_runs(rows, t, self.restart_gap_s, self._pose_interval_s):
+            try:
+                self._navigate(
+                    dev, t[start:stop], acc[start:stop], gyr[start:stop], counter[start:stop]
+                )
+            except (messages.PayloadError, ValueError) as exc:
+                self.service.reject(keys.imu(self.service.namespace, dev), exc, stop - start)
+
     def on_imu(self, key: str, block: messages.ImuBlock) -> None:
         """Run the block through its device's filter; publish the pose and state that are due."""
-        self._navigate(self._device_name(key), block)
+        self._navigate(self._device_name(key), block.t_device, block.acc, block.gyr, block.counter)
 
-    def _navigate(self, dev: str, block: messages.ImuBlock) -> None:
+    def _navigate(
+        self, dev: str, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
+    ) -> None:
         entry = self.devices.find(dev) or self._take(dev, self.standby.pop(dev))
         device, publisher = entry
         restarts = device.restarts
-        row = device.add_imu(block)
-        self.service.count("imu_samples", len(block))
+        row = device.add_samples(t, acc, gyr, counter)
+        self.service.count("imu_samples", len(t))
         if device.restarts != restarts:
             self.service.count("filter_restarts", device.restarts - restarts)
             self.service.log.warning("device=%s filter_restart gap", device.device)
