@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -227,13 +228,37 @@ def put_probe() -> None:
               f"p50 {p50} us  p99 {p99} us  max {most} us")  # fmt: skip
 
 
+def _profiled(
+    feed: Callable[[range], None], count: int, samples_per_step: int, title: str, entries: int
+) -> float:
+    """CPU µs per sample of ``feed`` over the first half of ``count`` steps (no profiler), then
+    the cProfile top entries of the second half, printed under ``title``."""
+    import cProfile
+    import pstats
+
+    half = count // 2
+    started = time.process_time()
+    feed(range(half))
+    spent = time.process_time() - started
+    profiler = cProfile.Profile()
+    profiler.enable()
+    feed(range(half, count))
+    profiler.disable()
+    stats = pstats.Stats(profiler)
+    total = stats.total_tt
+    print(f"{title}, {count - half} steps under cProfile: own time of the top functions (of "
+          f"{total:.2f} s):")  # fmt: skip
+    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:entries]
+    for (file, line, name), (_, calls, tottime, cumtime, _) in rows:
+        print(f"  {100 * tottime / total:5.1f}%  cum {100 * cumtime / total:5.1f}%  "
+              f"calls {calls:>8}  {Path(file).name}:{line}({name})")  # fmt: skip
+    return spent / (half * samples_per_step) * 1e6
+
+
 def handler_profile(n: int, seconds: float, rate: float, entries: int) -> float:
     """The navigation service's own code per sample, without the bus's threads: its imu and mag
     handlers called in this process on N devices' payloads (poses put on a real session).
     Prints the cProfile top entries; returns the CPU µs per imu sample."""
-    import cProfile
-    import pstats
-
     from services.navigation.service import NavigationService
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -259,26 +284,42 @@ def handler_profile(n: int, seconds: float, rate: float, entries: int) -> float:
                     service.on_imu_payload(imu_keys[d], payloads[i][d])
                 service.flush_imu()
 
-        half = count // 2
-        started = time.process_time()
-        feed(range(half))
-        spent = time.process_time() - started
-        profiler = cProfile.Profile()
-        profiler.enable()
-        feed(range(half, count))
-        profiler.disable()
+        return _profiled(feed, count, n, f"navigation handlers in-process, N={n}", entries)
     finally:
         service.service.close()
         router.close()
-    stats = pstats.Stats(profiler)
-    total = stats.total_tt
-    print(f"navigation handlers in-process, N={n}, {count - half} samples each under cProfile: "
-          f"own time of the top functions (of {total:.2f} s):")  # fmt: skip
-    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:entries]
-    for (file, line, name), (_, calls, tottime, cumtime, _) in rows:
-        print(f"  {100 * tottime / total:5.1f}%  cum {100 * cumtime / total:5.1f}%  "
-              f"calls {calls:>8}  {Path(file).name}:{line}({name})")  # fmt: skip
-    return spent / (half * n) * 1e6
+
+
+def calibration_handler_profile(n: int, seconds: float, rate: float, entries: int) -> float:
+    """The calibration service's own code per magnetometer sample, without the bus's threads:
+    its mag/raw handler and flush called in this process on N devices' payloads, one per device
+    per flush, each corrected by an active fit and put on a real session. Prints the cProfile
+    top entries; returns the CPU µs per sample."""
+    from services.calibration.service import CalibrationService
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fleet = FleetWalk(n, seconds, rate)
+    router = zenoh.open(bus.make_config(mode="router", listen=[endpoint], connect=[]))
+    with tempfile.TemporaryDirectory(prefix="magstep-bench-calib-") as folder:
+        store = Path(folder) / "calibration.sqlite"
+        store_with_fits(store, n)
+        service = CalibrationService(str(store), bus.BusSettings(connect=(endpoint,)), instance="p")
+        service.service.start()
+        try:
+            mag_keys = [keys.device_key("magstep", name, "mag/raw") for name in fleet.names]
+            indices = range(0, min(fleet.samples, int(seconds * rate)), fleet.mag_every)
+            mags = [[fleet.mag_payload(d, i, 0.0, False) for d in range(n)] for i in indices]
+
+            def feed(steps: range) -> None:
+                for i in steps:
+                    for d in range(n):
+                        service.on_mag_payload(mag_keys[d], mags[i][d])
+                    service.flush_mag()
+
+            return _profiled(feed, len(mags), n, f"calibration handlers in-process, N={n}", entries)
+        finally:
+            service.service.close()
+            router.close()
 
 
 def kernel_us_per_sample(fleet: FleetWalk) -> float:
@@ -587,6 +628,11 @@ def main() -> int:
         print(f"navigation handlers in-process (no profiler): {handler_us:.1f} us CPU per imu "
               f"sample, {handler_us * args.rate / 1e4:.2f}% of a core per device; the kernel "
               f"alone {kernel:.1f} us ({handler_us / kernel:.1f}x)")  # fmt: skip
+        mag_us = calibration_handler_profile(args.profile_devices, 16.0, args.rate, 12)
+        mag_rate = args.rate / FleetWalk.mag_every
+        print(f"calibration handlers in-process (no profiler): {mag_us:.1f} us CPU per "
+              f"magnetometer sample corrected, {mag_us * mag_rate / 1e4:.2f}% of a core per "
+              f"device at {mag_rate:.0f} Hz")  # fmt: skip
     if args.handlers_only:
         return 0
     results = []

@@ -91,7 +91,12 @@ class CounterRing:
         values = np.asarray(list(counters) if not isinstance(counters, np.ndarray) else counters)
         if values.size == 0:
             return
-        block = StoredBlock(int(values.min()), int(values.max()), int(values.size), payload)
+        self.add_span(int(values.min()), int(values.max()), int(values.size), payload)
+
+    def add_span(self, first: int, last: int, samples: int, payload: bytes) -> None:
+        """Keep ``payload``, whose ``samples`` samples have unwrapped counters ``first`` to
+        ``last``."""
+        block = StoredBlock(first, last, samples, payload)
         with self._lock:
             if self._blocks and block.first <= self._blocks[-1].last:
                 self._blocks.clear()

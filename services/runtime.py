@@ -535,13 +535,17 @@ class Publisher:
         self.matching = status.matching
         self.service.log.info("matching key=%s subscribers=%s", self.key, status.matching)
 
-    def put(self, message: messages.Message | bytes) -> None:
-        """Encode (unless bytes), keep in the ring (counted streams), publish."""
+    def put(self, message: messages.Message | bytes, counter: int | None = None) -> None:
+        """Encode (unless bytes), keep in the ring (counted streams: the message's counters,
+        or for the payload of one sample its ``counter``), publish."""
         payload = message if isinstance(message, bytes) else messages.encode(message)
-        if self.ring is not None and not isinstance(message, bytes):
-            counters = getattr(message, "counter", None)
-            if counters is not None:
-                self.ring.add(counters, payload)
+        if self.ring is not None:
+            if counter is not None:
+                self.ring.add_span(counter, counter, 1, payload)
+            elif not isinstance(message, bytes):
+                counters = getattr(message, "counter", None)
+                if counters is not None:
+                    self.ring.add(counters, payload)
         self.zenoh_publisher.put(payload)
         self.service.count("published")
         if self.matching:

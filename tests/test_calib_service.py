@@ -453,3 +453,62 @@ def test_the_recent_raw_readings_are_the_newest_in_order():
     np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])
     state.keep_raw(readings)
     np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])
+
+
+def test_one_sample_corrected_payloads_are_the_fit_applied_and_backfilled(
+    tmp_path, router_endpoint
+):
+    """Raw samples that come one per message and one per batch are corrected and packed one by
+    one (the packed path), the last ten of one batch as one block; each corrected sample is the
+    active fit applied to its raw field, and the stream's backfill queryable answers with the
+    same payloads."""
+    from common.calibration import Calibration
+    from common.calibration.field import given_field
+    from services.calibration.service import CalibrationService
+    from services.calibration.store import CalibrationStore
+
+    rng = np.random.default_rng(8)
+    hard_iron, soft_iron = rng.normal(0, 0.2, 3), np.eye(3) * 48.0 + rng.normal(0, 1.0, (3, 3))
+    store = tmp_path / "calibration.sqlite"
+    with CalibrationStore(store) as fits:
+        fits.add(DEV, Calibration(hard_iron, soft_iron, given_field(50.0), "paper"), "test")
+    raw = rng.normal(0, 1.0, (40, 3))
+    counters = 1_000 + 4 * np.arange(len(raw))
+    service = CalibrationService(str(store), bus.BusSettings(connect=(router_endpoint,)))
+    service.service.start()
+    received: list[bytes] = []
+    try:
+        with zenoh.open(bus.make_config(connect=[router_endpoint])) as session:
+            session.declare_subscriber(
+                keys.mag_corrected("magstep", DEV),
+                lambda sample: received.append(bus.sample_bytes(sample)),
+            )
+            time.sleep(0.5)
+            key = keys.mag_raw("magstep", DEV)
+            for k, (field, counter) in enumerate(zip(raw, counters, strict=True)):
+                block = messages.MagBlock(
+                    device=DEV, t_device=np.array([counter * 0.0025]),
+                    counter=np.array([counter]), t_host=np.array([1.7e9 + k]),
+                    magnetic_field=field[None, :], unit="normalised",
+                )  # fmt: skip
+                service.on_mag_payload(key, messages.encode(block))
+                if k < 30:
+                    service.flush_mag()
+            service.flush_mag()
+            assert wait_until(lambda: len(received) == 31, 10), len(received)
+            replies = session.get(
+                f"{keys.mag_corrected('magstep', DEV)}/backfill?from={counters[0]};"
+                f"to={counters[-1]}",
+                timeout=5.0,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            backfilled = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+    finally:
+        service.service.close()
+    blocks = [messages.decode(payload, "mag") for payload in received]
+    assert [len(b) for b in blocks] == [1] * 30 + [10]
+    assert np.concatenate([b.counter for b in blocks]).tolist() == counters.tolist()
+    assert all(b.unit == "uT" and b.calibration_version == 1 for b in blocks)
+    expected = (raw - hard_iron) @ soft_iron.T
+    np.testing.assert_allclose(np.vstack([b.magnetic_field for b in blocks]), expected)
+    assert backfilled == received

@@ -36,6 +36,7 @@ from common import bus, keys, messages, placement
 from common.bus import BusSettings
 from common.calibration import CalibrationRefused, calibrate
 from common.calibration.calibrate import SESSION_METHODS, Calibration
+from common.calibration.corrected_payload import CorrectedEncoder
 from common.calibration.field import GeomagneticField, given_field, igrf_field
 from common.calibration.gates import check_usable
 from common.calibration.in_use import InUseSettings
@@ -182,6 +183,14 @@ class DeviceState:
     publisher: Any = None
     raw_ring: np.ndarray = field(default_factory=lambda: np.empty((RECENT_RAW, 3)))
     raw_kept: int = 0
+    encoder: CorrectedEncoder | None = None
+
+    def encoder_for(self, device: str, unit: str, version: int) -> CorrectedEncoder:
+        """The packer of this device's one-sample corrected payloads for fit ``version``."""
+        encoder = self.encoder
+        if encoder is None or encoder.version != version or encoder.unit != unit:
+            encoder = self.encoder = CorrectedEncoder(device, unit, version)
+        return encoder
 
     def keep_raw(self, readings: np.ndarray) -> None:
         """Keep the newest RECENT_RAW readings (a ring: nothing is copied but the readings)."""
@@ -390,6 +399,18 @@ class CalibrationService:
             self.service.count("raw_without_fit", len(block))
             return
         corrected = fit.calibration.apply(block.magnetic_field)
+        if state.publisher is None:
+            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
+        self.service.count("corrected_samples", len(block))
+        if len(block) == 1:
+            unit = fit.calibration.field.unit
+            encoder = state.encoder_for(block.device, unit, fit.version)
+            counter = int(block.counter[0])
+            payload = encoder.encode(
+                float(block.t_device[0]), counter, float(block.t_host[0]), corrected[0]
+            )
+            state.publisher.put(payload, counter)
+            return
         out = messages.MagBlock(
             device=block.device,
             t_device=block.t_device,
@@ -399,10 +420,7 @@ class CalibrationService:
             unit=fit.calibration.field.unit,
             calibration_version=fit.version,
         )
-        if state.publisher is None:
-            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
         state.publisher.put(out)
-        self.service.count("corrected_samples", len(block))
 
     def on_imu_payload(self, key: str, payload: bytes) -> None:
         """An imu payload: decoded and checked only while a session collects for its device or

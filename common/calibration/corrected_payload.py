@@ -1,0 +1,63 @@
+"""One corrected magnetometer sample as a ``mag/corrected`` payload of the wire contract, packed
+directly: byte for byte what ``messages.encode`` gives for that sample's MagBlock, without
+building the block, its lists and a msgpack map (a corrected sample goes out for every device
+at the magnetometer's rate)."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import msgpack
+import numpy as np
+
+from common import messages
+
+_FLOAT = struct.Struct(">d")
+_FIELD_XYZ = struct.Struct(">BdBdBd")
+
+
+class CorrectedEncoder:
+    """The payload of one corrected sample of ``device``, in ``unit``, by fit ``version``."""
+
+    def __init__(self, device: str, unit: str, version: int) -> None:
+        self.device, self.unit, self.version = device, unit, version
+        pack = msgpack.packb
+        head = b"\x8a" + b"".join(pack(x) for x in ("v", messages.SCHEMA_VERSION, "type", "mag"))
+        head += pack("n") + pack(1) + pack("device") + pack(device)
+        self._t_device = head + pack("t_device") + b"\x91\xcb"
+        self._counter = pack("counter") + b"\x91"
+        self._t_host = pack("t_host") + b"\x91\xcb"
+        self._field = pack("magnetic_field") + b"\x91\x93"
+        self._tail = pack("unit") + pack(unit) + pack("calibration_version") + pack(version)
+
+    def encode(self, t_device: float, counter: int, t_host: float, field: np.ndarray) -> bytes:
+        """The payload of the sample at device time ``t_device`` (s), packet ``counter``, host
+        time ``t_host`` (s, Unix) with corrected ``field`` (3,); what ``messages.encode``
+        refuses (a non-finite value) raises as it does there."""
+        x, y, z = field.tolist()
+        if not math.isfinite(t_device + t_host + x + y + z):
+            return messages.encode(
+                messages.MagBlock(
+                    device=self.device,
+                    t_device=np.array([t_device]),
+                    counter=np.array([counter]),
+                    t_host=np.array([t_host]),
+                    magnetic_field=np.asarray(field, dtype=float).reshape(1, 3),
+                    unit=self.unit,
+                    calibration_version=self.version,
+                )  # fmt: skip
+            )
+        return b"".join(
+            (
+                self._t_device,
+                _FLOAT.pack(t_device),
+                self._counter,
+                msgpack.packb(counter),
+                self._t_host,
+                _FLOAT.pack(t_host),
+                self._field,
+                _FIELD_XYZ.pack(0xCB, x, 0xCB, y, 0xCB, z),
+                self._tail,
+            )
+        )
