@@ -324,12 +324,14 @@ class Standby:
         self.gained_at: float | None = None
         self.previous_owner: str | None = None
 
-    def keep(self, payload: bytes, now: float) -> None:
-        payloads = self.payloads
-        payloads.append((now, payload))
+    def keep(self, payloads: list[bytes], now: float) -> None:
+        """Keep ``payloads``, which came at ``now`` (host clock, s), and forget the kept ones
+        older than HANDOVER_BUFFER_S."""
+        kept = self.payloads
+        kept.extend((now, payload) for payload in payloads)
         cutoff = now - HANDOVER_BUFFER_S
-        while payloads[0][0] < cutoff:
-            payloads.popleft()
+        while kept[0][0] < cutoff:
+            kept.popleft()
 
 
 class NavigationService:
@@ -563,19 +565,19 @@ class NavigationService:
         check_message(block, self.service.limits)
         self._admit(lambda k, b: self._route_imu(k, payload, b), key, block)
 
-    def _navigates(self, dev: str, payload: bytes) -> bool:
-        """Whether this instance navigates ``dev`` now; when not, the payload is kept
+    def _navigates(self, dev: str, payloads: list[bytes]) -> bool:
+        """Whether this instance navigates ``dev`` now; when not, its ``payloads`` are kept
         undecoded for a hand-over (and the device given away if it was navigated here)."""
         if self.owner(dev) != self.instance:
             if dev in self.devices:
                 self._give(dev)
             standby, _ = self.standby.get(dev, Standby)
-            standby.keep(payload, time.monotonic())
+            standby.keep(payloads, time.monotonic())
             return False
         if dev not in self.devices:
             standby = self.standby.find(dev)
             if standby is not None and not self._ready_to_take(standby, dev):
-                standby.keep(payload, time.monotonic())
+                standby.keep(payloads, time.monotonic())
                 return False
             self.devices.admit(dev)
         return True
@@ -583,7 +585,7 @@ class NavigationService:
     def _route_imu(self, key: str, payload: bytes, block: messages.ImuBlock) -> None:
         """A decoded block, queued for its device when this instance navigates it."""
         dev = self._device_name(key)
-        if self._navigates(dev, payload):
+        if self._navigates(dev, [payload]):
             self._pending.setdefault(dev, []).append(block)
 
     def _key_device(self, key: str) -> str | None:
@@ -623,24 +625,26 @@ class NavigationService:
         return columns, items
 
     def _route_arrived(self) -> None:
-        """Route the imu payloads that came since the last flush: those of devices navigated
-        here decoded together (``_decode_by_device``) and queued per device in arrival order;
-        one of a device beyond ``limits.max_devices`` is rejected on its key."""
+        """Route the imu payloads that came since the last flush, grouped by device in arrival
+        order: those of devices navigated here decoded together (``_decode_by_device``) and
+        queued per device; those of a device beyond ``limits.max_devices`` rejected on their
+        keys."""
         arrived, self._arrived = self._arrived, []
         by_device: dict[str, list[tuple[str, bytes]]] = {}
         for key, payload in arrived:
             dev = self._key_device(key)
-            if dev is None:
-                continue
-            try:
-                navigated = self._navigates(dev, payload)
-            except messages.PayloadError as exc:
-                self.service.reject(key, exc)
-                continue
-            if navigated:
+            if dev is not None:
                 by_device.setdefault(dev, []).append((key, payload))
-        if by_device:
-            self._columns, items = self._decode_by_device(by_device)
+        navigated: dict[str, list[tuple[str, bytes]]] = {}
+        for dev, entries in by_device.items():
+            try:
+                if self._navigates(dev, [payload for _, payload in entries]):
+                    navigated[dev] = entries
+            except messages.PayloadError as exc:
+                for key, _ in entries:
+                    self.service.reject(key, exc)
+        if navigated:
+            self._columns, items = self._decode_by_device(navigated)
             for dev, mine in items.items():
                 self._pending.setdefault(dev, []).extend(mine)
 
