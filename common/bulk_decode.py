@@ -446,6 +446,8 @@ def decode_each(
     when accepted, else its block decoded and checked alone (``messages.decode``,
     ``limits.check_message``), else the reason it was refused."""
     columns = decode_columns(payloads, kind)
+    if columns.accepted.all():
+        return columns, list(range(len(payloads)))
     results: list[int | messages.Message | messages.PayloadError] = []
     for row, (payload, accepted) in enumerate(
         zip(payloads, columns.accepted.tolist(), strict=True)

@@ -613,6 +613,11 @@ class NavigationService:
         columns, results = bulk_decode.decode_each(entries, "imu", self.service.limits)
         items: dict[str, list[ImuItem]] = {}
         row = 0
+        if columns.accepted.all():
+            for dev, payloads in by_device.items():
+                items[dev] = list(range(row, row + len(payloads)))
+                row += len(payloads)
+            return columns, items
         for dev, payloads in by_device.items():
             mine = items[dev] = []
             for key, _ in payloads:
