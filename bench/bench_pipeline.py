@@ -67,6 +67,32 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_HZ
 
 
+THREAD_GROUPS = (("rx", "zenoh rx"), ("tx", "zenoh tx"), ("net", "zenoh other"),
+                 ("acc", "zenoh other"), ("app", "zenoh other"))  # fmt: skip
+"""zenoh's runtime threads by the start of their name; every other thread (named after the
+interpreter) runs Python."""
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU seconds of a process so far by thread group (THREAD_GROUPS, else
+    python); threads that ended are not counted."""
+    groups: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        group = next((g for prefix, g in THREAD_GROUPS if name.startswith(prefix + "-")), "python")
+        groups[group] = groups.get(group, 0.0) + (int(fields[11]) + int(fields[12])) / CLOCK_HZ
+    return groups
+
+
+def procs_pids(procs: dict[str, subprocess.Popen]) -> list[tuple[str, int]]:
+    """The services' labels and process ids."""
+    return [(label, process.pid) for label, process in procs.items()]
+
+
 def magstep(*args: str, log: Path, prefix: tuple[str, ...] = ()) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, *prefix, "-m", "services.cli", "--log-file", str(log), *args],
@@ -461,9 +487,11 @@ def run_config(
             time.sleep(0.5 + WARMUP_S)
             pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid}
             before = {label: cpu_s(pid) for label, pid in pids.items()}
+            threads_before = {label: thread_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_start = time.time()
             time.sleep(seconds)
             after = {label: cpu_s(pid) for label, pid in pids.items()}
+            threads_after = {label: thread_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_end = time.time()
             publisher.wait(seconds + 120)
             settle_started = time.monotonic()
@@ -476,6 +504,13 @@ def run_config(
     sent = np.load(folder / "sent.npy")
     result["cpu"] = {label: (after[label] - before[label]) / seconds for label in after}
     result["cpu"][FLOOR_LABEL] = floor_cpu
+    result["threads"] = {
+        label: {
+            group: (spent - threads_before[label].get(group, 0.0)) / seconds
+            for group, spent in sorted(groups.items())
+        }
+        for label, groups in threads_after.items()
+    }
     count = int(np.sum(np.isfinite(sent[0])))
     index = np.arange(sent.shape[1])
     schedule = sent[0, 0] + index / rate
@@ -539,6 +574,10 @@ def print_result(r: dict) -> None:
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent")  # fmt: skip
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())
     print(f"          CPU (% of a core): {cpu}")
+    for label, groups in r["threads"].items():
+        if label != "router":
+            split = ", ".join(f"{group} {100 * v:.1f}%" for group, v in groups.items())
+            print(f"            {label} by thread: {split}")
     navs = [v for label, v in r["cpu"].items() if label.startswith("navigation")]
     floor = r["cpu"][FLOOR_LABEL]
     rate = r["imu_sent"] / max(r["wall_s"], 1e-9)
