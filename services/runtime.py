@@ -150,7 +150,6 @@ class Service:
         self._subscribers: list[bus.ChannelSubscriber | bus.PolledSubscriber] = []
         self._signalled = False
         self._declared: list[Any] = []
-        self._streams: dict[str, SharedStream] = {}
         self.stopping = threading.Event()
         self.session: zenoh.Session | None = None
         self.log = logging.getLogger(f"magstep.{self.name}")
@@ -452,42 +451,18 @@ class Service:
             self._subscribers.remove(subscriber)
         subscriber.close()
 
-    def publisher(
-        self, key: str, ring_samples: int = backfill.DEFAULT_RING_SAMPLES, *, shared: bool = False
-    ) -> Publisher:
+    def publisher(self, key: str, ring_samples: int = backfill.DEFAULT_RING_SAMPLES) -> Publisher:
         """A counting publisher of messages on ``key``: congestion control by key and reach (BLOCK
         only when every subscriber is local); a counted stream also keeps its last
-        ``ring_samples`` samples, answered on ``{key}/backfill``.
-
-        ``shared``, for one stream a service publishes for many devices (navigation's poses,
-        calibration's corrected field): a device stream's key (``{ns}/dev/{dev}/{stream}``) is
-        put without declaring a zenoh publisher, and its backfill is answered by one queryable
-        for that stream of every device (``SharedStream``). Each declared publisher or queryable
-        adds to what the session spends on every message it receives (measured: fifty idle
-        publishers about doubled the receive cost of an imu subscriber). Whether anyone
-        subscribes is then judged for the stream of every device at once, and the service
-        needs the right to declare the queryable on ``{ns}/dev/*/{stream}/backfill``: a
-        service whose access is per device (acquisition) keeps ``shared`` off."""
+        ``ring_samples`` samples behind the backfill queryable ``{key}/backfill``."""
         session = self._require_session()
+        zenoh_publisher = bus.declare_publisher(session, key, self.local)
         ring = backfill.CounterRing(ring_samples) if backfill.is_recoverable(key) else None
-        parsed = keys.parse_device_key(self.namespace, key) if shared else None
-        if parsed is None:
-            zenoh_publisher = bus.declare_publisher(session, key, self.local)
-            matching = StreamMatching(self, key, zenoh_publisher)
-            pub = Publisher(self, zenoh_publisher, key, ring, matching)
-            pub.entities = [zenoh_publisher, matching.listener]
-            self._declared.extend(pub.entities)
-            if ring is not None:
-                pub.entities.append(self.queryable(backfill.backfill_key(key), pub.answer_backfill))
-            return pub
-        stream = keys.all_devices(self.namespace, parsed[1])
-        shared = self._streams.get(stream)
-        if shared is None:
-            shared = self._streams[stream] = SharedStream(self, stream)
-        pub = Publisher(self, UndeclaredPut(session, key, self.local), key, ring, shared.matching)
+        pub = Publisher(self, zenoh_publisher, key, ring)
+        pub.entities = [zenoh_publisher, zenoh_publisher.declare_matching_listener(pub.on_matching)]
+        self._declared.extend(pub.entities)
         if ring is not None:
-            shared.add_ring(key, ring)
-        pub.stream = shared
+            pub.entities.append(self.queryable(backfill.backfill_key(key), pub.answer_backfill))
         return pub
 
     def put(self, key: str, message: messages.Message) -> None:
@@ -504,10 +479,7 @@ class Service:
 
     def drop_publisher(self, publisher: Publisher) -> None:
         """Undeclare a publisher made by ``publisher`` (a device that went away), with its
-        matching listener and backfill queryable (for a device stream: forget its ring)."""
-        if publisher.stream is not None:
-            publisher.stream.drop_ring(publisher.key)
-            publisher.stream = None
+        matching listener and backfill queryable."""
         for entity in reversed(publisher.entities):
             try:
                 self._declared.remove(entity)
@@ -536,120 +508,32 @@ class Service:
         return queryable
 
 
-class StreamMatching:
-    """Whether a subscriber takes ``key`` (a wildcard for the stream of every device), from the
-    matching status of one declared zenoh publisher on it, kept by its listener and logged when
-    it changes."""
-
-    def __init__(self, service: Service, key: str, zenoh_publisher: zenoh.Publisher) -> None:
-        self.service = service
-        self.key = key
-        self.matching = zenoh_publisher.matching_status.matching
-        self.listener = zenoh_publisher.declare_matching_listener(self.on_matching)
-
-    def on_matching(self, status: zenoh.MatchingStatus) -> None:
-        """Matching listener: remember whether anyone subscribes."""
-        self.matching = status.matching
-        self.service.log.info("matching key=%s subscribers=%s", self.key, status.matching)
-
-
-class UndeclaredPut:
-    """Puts on one key through the session, with the congestion control and priority its key
-    calls for, without a declared publisher."""
-
-    def __init__(self, session: zenoh.Session, key: str, local: bool) -> None:
-        self.session = session
-        self.key_expr = zenoh.KeyExpr(key)
-        self.congestion_control = bus.congestion_for(key, local)
-        self.priority = bus.priority_for(key)
-
-    def put(self, payload: bytes) -> None:
-        self.session.put(
-            self.key_expr,
-            payload,
-            encoding=bus.MESSAGE_ENCODING,
-            congestion_control=self.congestion_control,
-            priority=self.priority,
-        )
-
-
-class SharedStream:
-    """One stream of every device a service publishes (``{ns}/dev/*/{stream}``): a declared
-    publisher on the wildcard for its matching status only, and for a counted stream one
-    backfill queryable answering from each device's ring."""
-
-    def __init__(self, service: Service, pattern: str) -> None:
-        self.service = service
-        self.pattern = pattern
-        session = service._require_session()
-        watcher = bus.declare_publisher(session, pattern, service.local)
-        self.matching = StreamMatching(service, pattern, watcher)
-        service._declared.extend([watcher, self.matching.listener])
-        self.rings: dict[str, backfill.CounterRing] = {}
-        self._queryable: zenoh.Queryable | None = None
-        self._lock = threading.Lock()
-
-    def add_ring(self, key: str, ring: backfill.CounterRing) -> None:
-        """Answer backfill queries on ``key`` from ``ring``."""
-        with self._lock:
-            self.rings[key] = ring
-            if self._queryable is None:
-                self._queryable = self.service.queryable(
-                    backfill.backfill_key(self.pattern), self.answer_backfill
-                )
-
-    def drop_ring(self, key: str) -> None:
-        with self._lock:
-            self.rings.pop(key, None)
-
-    def answer_backfill(self, query: zenoh.Query) -> None:
-        """Reply with every stored payload whose counters meet the query's ``from``..``to``, of
-        the device the query names (or of every device its key expression takes in), each on
-        its stream's backfill key."""
-        first, last = backfill.parse_range(bus.query_params(query))
-        asked = query.key_expr
-        with self._lock:
-            rings = list(self.rings.items())
-        replies = 0
-        for key, ring in rings:
-            reply_key = backfill.backfill_key(key)
-            if not asked.intersects(zenoh.KeyExpr(reply_key)):
-                continue
-            for payload in ring.between(first, last):
-                query.reply(reply_key, payload)
-                replies += 1
-        self.service.count("backfill_replies", replies)
-
-
 class Publisher:
     """Publishes messages on one key, counting them in the service's ``published`` counter.
 
-    Puts while no subscriber matches (``matching``: of this key, or of the stream of every
-    device for a device stream) are counted as ``unmatched`` and logged when that starts and
+    Puts while no subscriber matches are counted as ``unmatched`` and logged when that starts and
     ends. (A put that a router's access control drops is not reported back to the publisher.)
     """
 
     def __init__(
         self,
         service: Service,
-        sender: zenoh.Publisher | UndeclaredPut,
+        zenoh_publisher: zenoh.Publisher,
         key: str,
-        ring: backfill.CounterRing | None,
-        matching: StreamMatching,
+        ring: backfill.CounterRing | None = None,
     ) -> None:
         self.service = service
-        self.sender = sender
+        self.zenoh_publisher = zenoh_publisher
         self.key = key
         self.ring = ring
-        self._matching = matching
+        self.matching = zenoh_publisher.matching_status.matching
         self._unmatched_run = 0
-        self.entities: list[Any] = []
-        self.stream: SharedStream | None = None
+        self.entities: list[Any] = [zenoh_publisher]
 
-    @property
-    def matching(self) -> bool:
-        """Whether a subscriber takes this key (device streams: any device's of this stream)."""
-        return self._matching.matching
+    def on_matching(self, status: zenoh.MatchingStatus) -> None:
+        """Matching listener: remember whether anyone subscribes."""
+        self.matching = status.matching
+        self.service.log.info("matching key=%s subscribers=%s", self.key, status.matching)
 
     def put(self, message: messages.Message | bytes, counter: int | None = None) -> None:
         """Encode (unless bytes), keep in the ring (counted streams: the message's counters,
@@ -662,9 +546,9 @@ class Publisher:
                 counters = getattr(message, "counter", None)
                 if counters is not None:
                     self.ring.add(counters, payload)
-        self.sender.put(payload)
+        self.zenoh_publisher.put(payload)
         self.service.count("published")
-        if self._matching.matching:
+        if self.matching:
             if self._unmatched_run:
                 self.service.log.info(
                     "subscriber_back key=%s unmatched=%d", self.key, self._unmatched_run

@@ -147,23 +147,20 @@ def test_a_closed_port_is_told_as_router_unreachable():
     assert "router unreachable" in str(caught.value)
 
 
-def imu(counters: list[int], device: str = "d1") -> messages.ImuBlock:
+def imu(counters: list[int]) -> messages.ImuBlock:
     n = len(counters)
     return messages.ImuBlock(
-        device=device, t_device=np.asarray(counters, float) / 100, counter=np.asarray(counters),
+        device="d1", t_device=np.asarray(counters, float) / 100, counter=np.asarray(counters),
         t_host=np.full(n, time.time()), acc=np.zeros((n, 3)), gyr=np.zeros((n, 3)),
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("shared", [False, True], ids=["declared", "shared"])
-def test_a_service_publisher_answers_backfill_queries_from_its_ring_and_counts_unmatched_puts(
-    shared,
-):
+def test_a_service_publisher_answers_backfill_queries_from_its_ring_and_counts_unmatched_puts():
     port = free_port()
     router_conf = bus.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
     conf = bus.make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
     with zenoh.open(router_conf), Service("acquisition", config=conf, instance="t") as service:
-        pub = service.publisher("magstep/dev/d1/imu", ring_samples=50, shared=shared)
+        pub = service.publisher("magstep/dev/d1/imu", ring_samples=50)
         for c in range(100):
             pub.put(imu([c]))
         assert service.counters()["unmatched"] == 100
@@ -192,52 +189,6 @@ def test_a_service_publisher_answers_backfill_queries_from_its_ring_and_counts_u
             sub.undeclare()
         assert service.counters()["unmatched"] == 100
         assert service.counters()["published"] == 101
-
-
-def test_shared_publishers_of_many_devices_answer_backfill_by_device_through_one_queryable():
-    """Publishers made with ``shared``: one queryable on the stream of every device answers a
-    query for one device from that device's ring only, a query for every device from each ring
-    on each device's own key; a dropped publisher's ring is no longer answered."""
-    port = free_port()
-    router_conf = bus.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
-    conf = bus.make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
-    none = zenoh.ConsolidationMode.NONE
-    with zenoh.open(router_conf), Service("navigation", config=conf, instance="t") as service:
-        pubs = {
-            dev: service.publisher(f"magstep/dev/{dev}/imu", ring_samples=50, shared=True)
-            for dev in ("d1", "d2", "d3")
-        }
-        for c in range(20):
-            for k, (dev, pub) in enumerate(pubs.items()):
-                pub.put(imu([100 * k + c], dev))
-        assert service.counters()["unmatched"] == 60
-
-        def ask(asker: zenoh.Session, selector: str) -> list[tuple[str, int]]:
-            replies = asker.get(selector, timeout=5.0, consolidation=none)
-            return sorted(
-                (str(r.ok.key_expr), int(messages.decode(bus.sample_bytes(r.ok)).counter[0]))
-                for r in replies
-                if r.ok is not None
-            )
-
-        with zenoh.open(conf) as asker:
-            assert ask(asker, "magstep/dev/d2/imu/backfill?from=105;to=107") == [
-                ("magstep/dev/d2/imu/backfill", c) for c in (105, 106, 107)
-            ]
-            assert ask(asker, "magstep/dev/*/imu/backfill?from=0;to=201") == [
-                ("magstep/dev/d1/imu/backfill", c) for c in range(20)
-            ] + [("magstep/dev/d2/imu/backfill", c) for c in range(100, 120)] + [
-                ("magstep/dev/d3/imu/backfill", c) for c in (200, 201)
-            ]
-            service.drop_publisher(pubs["d2"])
-            assert ask(asker, "magstep/dev/d2/imu/backfill?from=0;to=1000") == []
-            assert len(ask(asker, "magstep/dev/d3/imu/backfill?from=0;to=1000")) == 20
-            sub = asker.declare_subscriber("magstep/dev/d1/imu")
-            assert wait_until(lambda: pubs["d3"].matching, 10)
-            pubs["d1"].put(imu([20]))
-            sub.undeclare()
-        assert service.counters()["unmatched"] == 60
-        assert service.counters()["published"] == 61
 
 
 def loopback_router_and_client() -> tuple[zenoh.Config, zenoh.Config]:

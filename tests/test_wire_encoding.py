@@ -71,7 +71,7 @@ def test_published_samples_declare_msgpack_with_the_schema_version(router_endpoi
         service = Service("probe", bus.BusSettings(namespace="t", connect=(router_endpoint,)))
         with service:
             publisher = service.publisher(keys.imu("t", "d"))
-            assert wait_until(lambda: publisher.matching, 20)
+            assert wait_until(lambda: publisher.zenoh_publisher.matching_status.matching, 20)
             t = np.array([0.0])
             block = messages.ImuBlock("d", t, np.array([0]), t, np.zeros((1, 3)), np.zeros((1, 3)))
             publisher.put(block)

@@ -163,7 +163,7 @@ class Acquisition:
         self._ensure_publishers()
         deadline = time.monotonic() + timeout_s
         while not self.service.stopping.is_set():
-            if any(p.matching for p in self._publishers.values()):
+            if any(p.zenoh_publisher.matching_status.matching for p in self._publishers.values()):
                 return True
             if time.monotonic() >= deadline:
                 return False

@@ -400,9 +400,7 @@ class CalibrationService:
             return
         corrected = fit.calibration.apply(block.magnetic_field)
         if state.publisher is None:
-            state.publisher = self.service.publisher(
-                keys.mag_corrected(self.ns, device), shared=True
-            )
+            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
         self.service.count("corrected_samples", len(block))
         if len(block) == 1:
             unit = fit.calibration.field.unit

@@ -418,7 +418,7 @@ class NavigationService:
 
         def make() -> tuple[DeviceNavigation, Publisher]:
             navigation = DeviceNavigation(dev, self.params, self.max_rate_hz, self.restart_gap_s)
-            return navigation, self.service.publisher(keys.pose(ns, dev), shared=True)
+            return navigation, self.service.publisher(keys.pose(ns, dev))
 
         (navigation, publisher), new = self.devices.get(dev, make)
         if not new:
@@ -478,9 +478,7 @@ class NavigationService:
         publisher = self._state_publishers.get(navigation.device)
         if publisher is None:
             key = keys.nav_state(self.service.namespace, navigation.device)
-            publisher = self._state_publishers[navigation.device] = self.service.publisher(
-                key, shared=True
-            )
+            publisher = self._state_publishers[navigation.device] = self.service.publisher(key)
         publisher.put(state)
         self.states[navigation.device] = state
 
