@@ -218,10 +218,11 @@ class FoxgloveConverter:
         self._segments: dict[str, int] = {}
         self._last_sensor_t: dict[str, float] = {}
 
-    def _due(self, key: str, t_host: Any) -> bool:
-        """Whether a sensor sample at host time ``t_host`` is due on ``key`` (the first, one at
-        least sensor_interval_s after the last converted, or one after time went backwards)."""
-        if type(t_host) is not float:
+    def due(self, key: str, t_host: Any) -> bool:
+        """Whether a sensor sample at host time ``t_host`` (s) is due on ``key`` (the first, one
+        at least sensor_interval_s after the last converted, one after time went backwards, or
+        one without a numeric time); one that is not is counted in ``decimated``."""
+        if type(t_host) not in (float, int):
             return True
         last = self._last_sensor_t.get(key)
         if last is not None and 0.0 <= t_host - last < self.sensor_interval_s - TIME_SLACK_S:
@@ -243,7 +244,7 @@ class FoxgloveConverter:
             points: list[dict[str, float]] = []
             times = body.get("t_host") if kind != "pose" else None
             for k in range(n):
-                if isinstance(times, list) and k < len(times) and not self._due(key, times[k]):
+                if isinstance(times, list) and k < len(times) and not self.due(key, times[k]):
                     continue
                 try:
                     out.extend(convert(key, body, k, points))

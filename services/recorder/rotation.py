@@ -13,6 +13,7 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -27,6 +28,10 @@ DEFAULT_CHUNK_BYTES = 1 << 20
 DEFAULT_CHUNK_SECONDS = 1.0
 DEFAULT_ROTATE_BYTES = 1 << 30
 DEFAULT_ROTATE_SECONDS = 3600.0
+
+Record = tuple[str, SchemaSpec, bytes, int, int, int]
+"""One message for ``RecordingWriter.write_many``: topic, schema, data, log time and publish
+time (ns since the epoch), sequence number."""
 
 
 def host_name() -> str:
@@ -125,11 +130,7 @@ class RecordingWriter:
             now = time.monotonic()
             file = self._file
             if file is None or now >= self._file_deadline:
-                if self._closed:
-                    raise RuntimeError("writer is closed")
-                if file is not None:
-                    self._finish_file()
-                file = self._open_file(now)
+                file = self._next_file(now)
             channel = self._channels.get((topic, schema.name))
             if channel is None:
                 channel = self._register(file, topic, schema)
@@ -142,6 +143,48 @@ class RecordingWriter:
             self.messages += 1
             if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
                 self._close_chunk()
+
+    def write_many(self, records: Sequence[Record]) -> list[tuple[int, Exception]]:
+        """Append ``records`` in order under one lock and one clock reading, each as ``write``
+        would (the chunk and file bounds checked after every message); the records that could
+        not be written, by index, with their error (the others are written)."""
+        failed: list[tuple[int, Exception]] = []
+        with self._lock:
+            now = time.monotonic()
+            channels = self._channels
+            file = self._file
+            for index, (topic, schema, data, log_time_ns, publish_time_ns, sequence) in enumerate(
+                records
+            ):
+                try:
+                    if file is None or now >= self._file_deadline:
+                        file = self._next_file(now)
+                    channel = channels.get((topic, schema.name))
+                    if channel is None:
+                        channel = self._register(file, topic, schema)
+                    if file.pending_messages == 0:
+                        self._chunk_deadline = now + self.chunk_seconds
+                    file.add_message(channel[0], log_time_ns, data, publish_time_ns, sequence)
+                except Exception as exc:
+                    failed.append((index, exc))
+                    continue
+                counters = channel[1]
+                counters.messages += 1
+                counters.bytes += len(data)
+                self.messages += 1
+                if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
+                    self._close_chunk()
+                    file = self._file
+        return failed
+
+    def _next_file(self, now: float) -> ChunkedFileWriter:
+        """The file to write into at ``now``: the current one finished when due, a new one
+        opened; RuntimeError after close."""
+        if self._closed:
+            raise RuntimeError("writer is closed")
+        if self._file is not None:
+            self._finish_file()
+        return self._open_file(now)
 
     def tick(self, slack_s: float = 0.0) -> None:
         """Close the open chunk if it is due within ``slack_s`` (the caller's tick interval, so

@@ -108,10 +108,15 @@ def classify(payload: bytes) -> Classified:
 def _first_host_time_ns(t_host: Any) -> int | None:
     if not isinstance(t_host, list) or not t_host:
         return None
-    first = t_host[0]
-    if type(first) not in (float, int) or not math.isfinite(first) or first < 0:
+    return host_time_ns(t_host[0])
+
+
+def host_time_ns(t_s: Any) -> int | None:
+    """A host time in s since the Unix epoch as a log time in ns; None unless it is a finite,
+    non-negative number."""
+    if type(t_s) not in (float, int) or not math.isfinite(t_s) or t_s < 0:
         return None
-    return int(round(first * 1e9))
+    return int(round(t_s * 1e9))
 
 
 class CounterGaps:

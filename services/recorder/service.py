@@ -2,8 +2,13 @@
 
 One subscriber (default ``{ns}/**``) queues samples in a bounded FifoChannel drained by one writer
 thread; when the writer falls behind, the channel fills and the publishers (congestion control
-BLOCK) wait, so memory stays bounded whatever the rate. A timer thread closes idle chunks every
-0.1 s so that a killed recorder loses at most the last ``chunk_seconds``.
+BLOCK) wait, so memory stays bounded whatever the rate. The writer thread records what it took in
+one go as a batch: the one-sample imu and mag/raw payloads of a batch (at least BULK_MIN) have
+their kind, counter and host time read in one compiled pass (``common.bulk_decode``, which
+accepts only what it checks completely; every other payload is classified alone), the messages
+are written under one lock, each stream's counters are counted once per batch, and a sensor
+sample is unpacked for its Foxglove copy only when that copy is due. A timer thread closes idle
+chunks every 0.1 s so that a killed recorder loses at most the last ``chunk_seconds``.
 
 Per sample: log time is the first sample's host time ``t_host[0]`` when the payload has one, else
 the receive time; publish time is the zenoh timestamp when the sample carries one, else the receive
@@ -29,11 +34,12 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import msgpack
 import zenoh
 
-from common import backfill, bus, keys
+from common import backfill, bulk_decode, bus, keys
 from common.foxglove import FoxgloveConverter
 from services.calibration.client import fit_version
 from services.recorder import rotation, schemas
@@ -58,17 +64,36 @@ CALIBRATION_RETRY_S = 10.0
 _FITS = ("calibration", "mag/corrected")
 """The device streams that tell which fits are in force."""
 
+BULK_KINDS = {"imu": "imu", "mag/raw": "mag"}
+"""Device streams whose one-sample payloads are read in bulk, and their message kind (not the
+streams that tell of fits: their payloads are unpacked for the fit's version)."""
+BULK_MIN = 8
+"""Payloads of one bulk kind in a batch from which they are read in one pass."""
+
+
+class _Row(NamedTuple):
+    """What the recorder needs of a one-sample payload read in bulk: kind, counter, host time."""
+
+    kind: str
+    counter: int
+    t_host_s: float
+
+
+Entry = tuple[str, bytes, int]
+"""One received payload: key, payload bytes, publish time (ns since the epoch)."""
+
 
 class _Stream:
     """What the recorder keeps per key: its (device, stream) when it is a device key, whether
     it is recoverable and tells of fits, its sequence number, counter gaps and gap ledger."""
 
-    __slots__ = ("device", "fits", "gaps", "ledger", "recoverable", "sequence")
+    __slots__ = ("bulk", "device", "fits", "gaps", "ledger", "recoverable", "sequence")
 
     def __init__(self, device: tuple[str, str] | None, recoverable: bool, fits: bool) -> None:
         self.device = device
         self.recoverable = recoverable
         self.fits = fits
+        self.bulk = BULK_KINDS.get(device[1]) if device is not None else None
         self.sequence = 0
         self.gaps: schemas.CounterGaps | None = None
         self.ledger: backfill.GapLedger | None = None
@@ -103,6 +128,7 @@ class Recorder:
         self._published: dict[str, int] = {}
         self._count_lock = threading.Lock()
         self._subscriber: bus.ChannelSubscriber | None = None
+        self._pending: list[zenoh.Sample] = []
         self.foxglove = FoxgloveConverter()
         self._ticker: threading.Thread | None = None
 
@@ -115,10 +141,11 @@ class Recorder:
         self._subscriber = bus.ChannelSubscriber(
             self.service.session,
             self.key_expr,
-            self.on_sample,
+            self._pending.append,
             capacity=self.queue,
             on_error=self._on_error,
             name="recorder-writer",
+            flush=self.flush,
         )
         self.service.add_closer(self._subscriber.close)
         self._ticker = threading.Thread(target=self._tick, name="recorder-chunks", daemon=True)
@@ -154,21 +181,39 @@ class Recorder:
                 self.service.count(name, delta)
                 self._published[name] = value
 
-    def on_sample(self, sample: zenoh.Sample) -> None:
-        """Record one sample; nothing in its payload can make this raise."""
+    def flush(self) -> None:
+        """Record the samples the subscriber took off its channel since the last flush; a
+        failure of the whole batch counts each of its samples in ``recorder_lost``."""
+        samples = self._pending[:]
+        self._pending.clear()
+        if not samples:
+            return
         received_ns = time.time_ns()
-        stamp = sample.timestamp
-        self.record(
-            str(sample.key_expr),
-            sample.payload.to_bytes(),
-            received_ns,
-            stamp.get_time_as_ntp64().as_nanos() if stamp is not None else received_ns,
-        )
+        try:
+            entries: list[Entry] = []
+            for sample in samples:
+                stamp = sample.timestamp
+                entries.append(
+                    (
+                        str(sample.key_expr),
+                        sample.payload.to_bytes(),
+                        received_ns if stamp is None else stamp.get_time_as_ntp64().as_nanos(),
+                    )
+                )
+            self.record_many(entries, received_ns)
+        except Exception:
+            self.recorder_lost += len(samples)
+            log.exception("record_failed samples=%d", len(samples))
 
     def record(self, key: str, payload: bytes, received_ns: int, publish_ns: int) -> None:
         """Classify and write one payload received on ``key``."""
+        self.record_many([(key, payload, publish_ns)], received_ns)
+
+    def record_many(self, entries: list[Entry], received_ns: int) -> None:
+        """Classify and write payloads in the order received, all received at ``received_ns``
+        (the log time of those that carry no host time)."""
         with self._record_lock:
-            self._record(key, payload, received_ns, publish_ns)
+            self._record_many(entries, received_ns)
 
     def _stream(self, key: str) -> _Stream:
         stream = self._streams.get(key)
@@ -179,46 +224,123 @@ class Recorder:
             )
         return stream
 
-    def _record(self, key: str, payload: bytes, received_ns: int, publish_ns: int) -> None:
-        self.received += 1
-        found = schemas.classify(payload)
-        stream = self._stream(key)
-        sequence = stream.sequence = stream.sequence + 1
-        try:
-            self.writer.write(
-                key,
-                schemas.schema_for(found.kind),
-                payload,
-                received_ns if found.log_time_ns is None else found.log_time_ns,
-                publish_ns,
-                sequence & 0xFFFFFFFF,
+    def _classify(
+        self, entries: list[Entry], streams: list[_Stream]
+    ) -> list[_Row | schemas.Classified]:
+        """Each payload's kind: the one-sample imu and mag/raw payloads of a bulk kind with at
+        least BULK_MIN in the batch read in one pass, every other one by ``schemas.classify``."""
+        rows_of: dict[str, list[int]] = {}
+        for index, stream in enumerate(streams):
+            if stream.bulk is not None:
+                rows_of.setdefault(stream.bulk, []).append(index)
+        found: list[_Row | schemas.Classified | None] = [None] * len(entries)
+        for kind, rows in rows_of.items():
+            if len(rows) < BULK_MIN:
+                continue
+            columns = bulk_decode.decode_columns([entries[i][1] for i in rows], kind)
+            for index, accepted, counter, t_host in zip(
+                rows,
+                columns.accepted.tolist(),
+                columns.column("counter").tolist(),
+                columns.column("t_host").tolist(),
+                strict=True,
+            ):
+                if accepted:
+                    found[index] = _Row(kind, counter, t_host)
+        return [
+            schemas.classify(entry[1]) if row is None else row
+            for entry, row in zip(entries, found, strict=True)
+        ]
+
+    def _record_many(self, entries: list[Entry], received_ns: int) -> None:
+        self.received += len(entries)
+        streams = [self._stream(key) for key, _, _ in entries]
+        found = self._classify(entries, streams)
+        records: list[rotation.Record] = []
+        for (key, payload, publish_ns), stream, row in zip(entries, streams, found, strict=True):
+            log_ns = row.log_time_ns if type(row) is schemas.Classified else None
+            if type(row) is _Row:
+                log_ns = schemas.host_time_ns(row.t_host_s)
+            stream.sequence += 1
+            records.append(
+                (
+                    key,
+                    schemas.schema_for(row.kind),
+                    payload,
+                    received_ns if log_ns is None else log_ns,
+                    publish_ns,
+                    stream.sequence & 0xFFFFFFFF,
+                )
             )
-        except Exception as exc:
-            self.recorder_lost += 1
+        failed = self.writer.write_many(records)
+        for index, exc in failed:
+            key, payload, _ = entries[index]
             log.error("write_failed key=%s bytes=%d error=%r", key, len(payload), exc)
-            return
-        self.written += 1
+        self.recorder_lost += len(failed)
+        self.written += len(entries) - len(failed)
+        skip = {index for index, _ in failed}
+        runs: dict[str, list[int]] = {}
+        copies: list[rotation.Record] = []
+        for index, ((key, payload, publish_ns), stream, row) in enumerate(
+            zip(entries, streams, found, strict=True)
+        ):
+            if index in skip:
+                continue
+            try:
+                if type(row) is _Row:
+                    runs.setdefault(key, []).append(row.counter)
+                    if self.foxglove.due(key, row.t_host_s):
+                        self._foxglove_copies(key, msgpack.unpackb(payload), publish_ns, copies)
+                    continue
+                self._after_write(key, stream, row, publish_ns, runs, copies)
+            except Exception as exc:
+                self.recorder_lost += 1
+                log.error("record_failed key=%s error=%r", key, exc, exc_info=exc)
+        for key, counters in runs.items():
+            self._count(key, self._streams[key], counters)
+        for index, exc in self.writer.write_many(copies):
+            log.error("write_failed key=%s error=%r", copies[index][0], exc)
+
+    def _after_write(
+        self,
+        key: str,
+        stream: _Stream,
+        found: schemas.Classified,
+        publish_ns: int,
+        runs: dict[str, list[int]],
+        copies: list[rotation.Record],
+    ) -> None:
+        """Count, copy for Foxglove and note the fit of one payload classified alone, after the
+        counters its key's bulk rows of this batch left in ``runs``."""
         kind = found.kind
         if kind == schemas.RAW_KIND:
             self.raw += 1
         elif kind in schemas.COUNTER_KINDS:
-            gaps = stream.gaps
-            if gaps is None:
-                gaps = stream.gaps = self.lost_samples[key] = schemas.CounterGaps()
+            earlier = runs.pop(key, None)
+            if earlier:
+                self._count(key, stream, earlier)
             counters = found.body.get("counter")  # type: ignore[union-attr]
-            lost = gaps.update(counters)
-            if stream.recoverable and isinstance(counters, list):
-                if stream.ledger is None:
-                    stream.ledger = self.ledgers.setdefault(key, backfill.GapLedger())
-                stream.ledger.observe(counters)
-            if lost:
-                self.lost_total += lost
-                if lost > 0:
-                    log.warning("counter_gap key=%s lost_samples=%d", key, lost)
+            if isinstance(counters, list):
+                self._count(key, stream, [c for c in counters if type(c) is int])
         if found.body is not None:
-            self._record_foxglove(key, found.body, publish_ns)
+            self._foxglove_copies(key, found.body, publish_ns, copies)
             if stream.fits:
                 self._note_calibration(stream.device, kind, found.body)
+
+    def _count(self, key: str, stream: _Stream, counters: list[int]) -> None:
+        """Feed a stream's counters, in the order received, to its gap count and gap ledger."""
+        gaps = stream.gaps
+        if gaps is None:
+            gaps = stream.gaps = self.lost_samples[key] = schemas.CounterGaps()
+        lost = gaps.update(counters)
+        if stream.recoverable:
+            if stream.ledger is None:
+                stream.ledger = self.ledgers.setdefault(key, backfill.GapLedger())
+            stream.ledger.observe(counters)
+        if lost:
+            self.lost_total += lost
+            if lost > 0:
+                log.warning("counter_gap key=%s lost_samples=%d", key, lost)
 
     def _note_calibration(self, parsed: Any, kind: str, body: dict[str, Any]) -> None:
         """Keep the fits in force in the recording: a calibration record marks its version as
@@ -262,17 +384,16 @@ class Recorder:
             if version in self.calibrations.get(device, ()):
                 return
             now_ns = time.time_ns()
-            self._record(keys.calibration(ns, device), payload, now_ns, now_ns)
+            self._record_many([(keys.calibration(ns, device), payload, now_ns)], now_ns)
         log.info("calibration_recorded device=%s version=%d (asked for)", device, version)
 
-    def _record_foxglove(self, key: str, body: dict[str, Any], publish_ns: int) -> None:
+    def _foxglove_copies(
+        self, key: str, body: dict[str, Any], publish_ns: int, copies: list[rotation.Record]
+    ) -> None:
         for message in self.foxglove.convert(key, body):
-            try:
-                self.writer.write(
-                    message.topic, message.schema, message.data, message.log_time_ns, publish_ns
-                )
-            except Exception as exc:
-                log.error("write_failed key=%s error=%r", message.topic, exc)
+            copies.append(
+                (message.topic, message.schema, message.data, message.log_time_ns, publish_ns, 0)
+            )
 
     def _fill_gaps(self) -> None:
         while not self.service.stopping.wait(BACKFILL_PERIOD_S):
