@@ -24,8 +24,8 @@ it every BACKFILL_PERIOD_S, at most BACKFILL_ATTEMPTS times; what comes back is 
 own log time and no longer counts as lost (``backfilled``).
 
 Status (``details`` of the runtime's status): current file, files written, messages and bytes per
-key, samples missing from the recorded counters per key (``lost_samples``), and
-``recorder_lost``: messages received but not written (must stay zero).
+key, samples missing from the recorded counters per key (``lost_samples``), payloads read in bulk
+(``read_in_bulk``), and ``recorder_lost``: messages received but not written (must stay zero).
 """
 
 from __future__ import annotations
@@ -121,6 +121,7 @@ class Recorder:
         self.lost_total = 0
         self.recorder_lost = 0
         self.backfilled = 0
+        self.read_in_bulk = 0
         self.ledgers: dict[str, backfill.GapLedger] = {}
         self.calibrations: dict[str, set[int]] = {}
         self._calibration_asked: dict[tuple[str, int], float] = {}
@@ -247,6 +248,7 @@ class Recorder:
             ):
                 if accepted:
                     found[index] = _Row(kind, counter, t_host)
+                    self.read_in_bulk += 1
         return [
             schemas.classify(entry[1]) if row is None else row
             for entry, row in zip(entries, found, strict=True)
@@ -486,6 +488,7 @@ class Recorder:
             "raw": self.raw,
             "recorder_lost": self.recorder_lost,
             "backfilled": self.backfilled,
+            "read_in_bulk": self.read_in_bulk,
             "missing": {k: v.ranges() for k, v in list(self.ledgers.items()) if v.missing},
             "keys": per_key,
             "keys_recorded": len(topics),
