@@ -111,14 +111,35 @@ def rss_mib(pid: int) -> tuple[float, float]:
     return values.get("VmRSS", 0.0), values.get("VmHWM", 0.0)
 
 
-def recorder_written(session: zenoh.Session, instance: str) -> int | None:
-    """Messages the recorder INSTANCE says it has written, or None when it does not answer."""
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU time (user + system, s) of a process's threads, summed per thread name, from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # the thread ended
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_between(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    """CPU seconds per thread name spent between two ``thread_cpu_s`` readings."""
+    return {name: after[name] - before.get(name, 0.0) for name in after}
+
+
+def recorder_status(session: zenoh.Session, instance: str) -> tuple[int, dict] | None:
+    """Messages the recorder INSTANCE says it has written and its status details, or None when
+    it does not answer."""
     from common import bus, keys, messages
 
     for reply in session.get(keys.status(NAMESPACE, "recorder", instance), timeout=2.0):
         if reply.ok is not None:
             status = messages.decode(bus.sample_bytes(reply.ok), "status")
-            return status.counters.get("written", 0)
+            return status.counters.get("written", 0), status.details or {}
     return None
 
 
@@ -213,8 +234,12 @@ def main() -> int:
         )
         samples: list[tuple[float, float]] = []
         started = time.monotonic()
+        cpu_start = {"recorder": thread_cpu_s(recorder.pid), "publisher": {}}
         try:
             while publisher.poll() is None:
+                if not cpu_start["publisher"]:
+                    cpu_start["publisher"] = thread_cpu_s(publisher.pid)
+                cpu_publisher = thread_cpu_s(publisher.pid)
                 samples.append((time.monotonic() - started, rss_mib(recorder.pid)[0]))
                 time.sleep(0.5)
             report = json.loads(publisher.stdout.read().splitlines()[0])
@@ -223,12 +248,16 @@ def main() -> int:
                 return 1
             sent = report["sent"]
             deadline = time.monotonic() + 120
-            while (recorder_written(session, instance) or 0) < sent:
+            while (status := recorder_status(session, instance) or (0, {}))[0] < sent:
                 if time.monotonic() > deadline:
                     break
                 time.sleep(0.05)
             drained = time.monotonic()
             peak = rss_mib(recorder.pid)[1]
+            cpu = {
+                "recorder": cpu_between(cpu_start["recorder"], thread_cpu_s(recorder.pid)),
+                "publisher": cpu_between(cpu_start["publisher"], cpu_publisher),
+            }
         finally:
             recorder.send_signal(signal.SIGTERM)
             recorder.wait(timeout=60)
@@ -255,6 +284,20 @@ def main() -> int:
         else f"throughput: {rate:,.0f} msg/s WITH LOSS"
     )
     print(f"ratio to baseline: {rate / base:.2f}")
+    details = status[1]
+    if details.get("batches"):
+        print(
+            f"recorder batches: {details['batches']:,}, {seen / details['batches']:.1f} messages "
+            f"per batch; {details.get('read_in_bulk', 0):,} payloads read in bulk"
+        )
+    span = drained - report["start"]
+    for role, threads in cpu.items():
+        busiest = sorted(threads.items(), key=lambda item: -item[1])[:4]
+        print(
+            f"{role} CPU over the run: {sum(threads.values()) / span * 100:.0f} % of a core "
+            f"({sum(threads.values()) / seen * 1e6:.1f} us per message); busiest threads "
+            + ", ".join(f"{name} {t / span * 100:.0f} %" for name, t in busiest)
+        )
     if samples:
         tenth = max(1, len(samples) // 10)
         trace = ", ".join(f"{t:.0f}s {rss:.0f}" for t, rss in samples[::tenth])

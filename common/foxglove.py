@@ -230,6 +230,22 @@ class FoxgloveConverter:
             return False
         return True
 
+    def first_due(self, key: str, times: list[float], start: int = 0) -> int:
+        """The index of the first sample of ``times`` (host times, s) from ``start`` that is due
+        on ``key`` (``due``), ``len(times)`` when none is; those before it are counted in
+        ``decimated``."""
+        last = self._last_sensor_t.get(key)
+        if last is None:
+            return start if start < len(times) else len(times)
+        window = self.sensor_interval_s - TIME_SLACK_S
+        for at in range(start, len(times)):
+            t_host = times[at]
+            if type(t_host) not in (float, int) or not 0.0 <= t_host - last < window:
+                self.decimated += at - start
+                return at
+        self.decimated += len(times) - start
+        return len(times)
+
     def convert(self, key: str, body: dict[str, Any]) -> list[FoxgloveMessage]:
         """The Foxglove messages of one payload map received on bus ``key`` (empty for status
         and for what is not a magstep map)."""

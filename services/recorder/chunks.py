@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import struct
 import zlib
+from collections.abc import Sequence
 from typing import BinaryIO
 
 import zstandard
@@ -161,6 +162,48 @@ class ChunkedFileWriter:
         elif log_time > self._chunk_end:
             self._chunk_end = log_time
         self._chunk_messages += 1
+
+    def add_many(
+        self, records: Sequence[tuple], channel_ids: Sequence[int], start: int
+    ) -> list[tuple[int, Exception]]:
+        """Append one Message record per ``records[start + k]`` on ``channel_ids[k]`` (records
+        as ``RecordingWriter.write_many`` takes them: data, log time, publish time and sequence
+        at positions 2 to 5); those whose fields do not fit a Message record are left out and
+        returned, by index, with their error."""
+        failed: list[tuple[int, Exception]] = []
+        parts, index, counts = self._parts, self._index, self.channel_counts
+        pack, opcode, fixed = _MESSAGE_HEAD.pack, Opcode.MESSAGE, _MESSAGE_FIXED
+        size = self._size
+        first, last = self._chunk_start, self._chunk_end
+        if self._chunk_messages == 0 and channel_ids:
+            first, last = 1 << 64, -1
+        added = 0
+        for at, channel_id in enumerate(channel_ids, start):
+            _, _, data, log_time, publish_time, sequence = records[at]
+            try:
+                head = pack(opcode, fixed + len(data), channel_id, sequence, log_time, publish_time)
+            except Exception as exc:  # struct.error: a time or sequence out of range
+                failed.append((at, exc))
+                continue
+            parts.append(head)
+            parts.append(data)
+            entries = index.get(channel_id)
+            if entries is None:
+                entries = index[channel_id] = []
+            entries.append(log_time)
+            entries.append(size)
+            size += len(head) + len(data)
+            counts[channel_id] += 1
+            if log_time < first:
+                first = log_time
+            if log_time > last:
+                last = log_time
+            added += 1
+        if added:
+            self._size = size
+            self._chunk_start, self._chunk_end = first, last
+            self._chunk_messages += added
+        return failed
 
     def add_metadata(self, name: str, values: dict[str, str]) -> None:
         """A Metadata record in the data section (outside chunks), indexed in the summary."""

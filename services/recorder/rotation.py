@@ -7,6 +7,7 @@ start time and host.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import re
@@ -19,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import BinaryIO
 
-from services.recorder.chunks import ChunkedFileWriter
+from services.recorder.chunks import MESSAGE_RECORD_OVERHEAD, ChunkedFileWriter
 from services.recorder.schemas import SchemaSpec
 
 log = logging.getLogger("magstep.recorder")
@@ -145,37 +146,64 @@ class RecordingWriter:
                 self._close_chunk()
 
     def write_many(self, records: Sequence[Record]) -> list[tuple[int, Exception]]:
-        """Append ``records`` in order under one lock and one clock reading, each as ``write``
-        would (the chunk and file bounds checked after every message); the records that could
-        not be written, by index, with their error (the others are written)."""
+        """Append ``records`` in order under one lock and one clock reading, as ``write`` would
+        one by one (a chunk closed once it holds ``chunk_bytes``); the records that could not be
+        written, by index, with their error (the others are written)."""
         failed: list[tuple[int, Exception]] = []
         with self._lock:
             now = time.monotonic()
-            channels = self._channels
-            file = self._file
-            for index, (topic, schema, data, log_time_ns, publish_time_ns, sequence) in enumerate(
-                records
-            ):
+            index = 0
+            while index < len(records):
+                file = self._file
                 try:
                     if file is None or now >= self._file_deadline:
                         file = self._next_file(now)
-                    channel = channels.get((topic, schema.name))
-                    if channel is None:
-                        channel = self._register(file, topic, schema)
-                    if file.pending_messages == 0:
-                        self._chunk_deadline = now + self.chunk_seconds
-                    file.add_message(channel[0], log_time_ns, data, publish_time_ns, sequence)
                 except Exception as exc:
                     failed.append((index, exc))
+                    index += 1
                     continue
-                counters = channel[1]
-                counters.messages += 1
-                counters.bytes += len(data)
-                self.messages += 1
+                if file.pending_messages == 0:
+                    self._chunk_deadline = now + self.chunk_seconds
+                index = self._fill_chunk(file, records, index, failed)
                 if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
                     self._close_chunk()
-                    file = self._file
         return failed
+
+    def _fill_chunk(
+        self,
+        file: ChunkedFileWriter,
+        records: Sequence[Record],
+        start: int,
+        failed: list[tuple[int, Exception]],
+    ) -> int:
+        """Add ``records`` from ``start`` to the open chunk until it holds ``chunk_bytes``; the
+        index of the first record left."""
+        channels = self._channels
+        room = self.chunk_bytes - file.pending_bytes
+        ids: list[int] = []
+        topics: list[TopicCounters] = []
+        for topic, schema, data, *_ in itertools.islice(records, start, None):
+            channel = channels.get((topic, schema.name))
+            if channel is None:
+                before = file.pending_bytes
+                channel = self._register(file, topic, schema)
+                room -= file.pending_bytes - before
+            ids.append(channel[0])
+            counters = channel[1]
+            counters.messages += 1
+            counters.bytes += len(data)
+            topics.append(counters)
+            room -= len(data) + MESSAGE_RECORD_OVERHEAD
+            if room <= 0:
+                break
+        refused = file.add_many(records, ids, start)
+        for index, _ in refused:
+            counters = topics[index - start]
+            counters.messages -= 1
+            counters.bytes -= len(records[index][2])
+        failed.extend(refused)
+        self.messages += len(ids) - len(refused)
+        return start + len(ids)
 
     def _next_file(self, now: float) -> ChunkedFileWriter:
         """The file to write into at ``now``: the current one finished when due, a new one

@@ -18,6 +18,7 @@ from functools import cache
 from typing import Any, NamedTuple
 
 import msgpack
+import numpy as np
 
 from common import messages
 from common.backfill import CounterStride
@@ -119,6 +120,15 @@ def host_time_ns(t_s: Any) -> int | None:
     return int(round(t_s * 1e9))
 
 
+def continues(last: int | None, stride: CounterStride, counters: np.ndarray) -> bool:
+    """Whether ``counters`` go on from ``last`` by the stride learnt (from two steps or more) at
+    every step: nothing lost, nothing new to learn, so only the last counter is to be kept."""
+    if last is None or stride.steps < 2 or counters.size == 0:
+        return False
+    step = stride.value
+    return int(counters[0]) - last == step and bool((np.diff(counters) == step).all())
+
+
 class CounterGaps:
     """Samples missing from one key's stream, from its unwrapped packet ``counter`` column.
 
@@ -140,8 +150,14 @@ class CounterGaps:
         self._first_lost = 0
 
     def update(self, counters: Any) -> int:
-        """Feed one block's counter column; returns the samples lost before and inside it
-        (negative when a stride learnt now shows that the first step lost fewer)."""
+        """Feed one block's counter column (a list, or an integer array); returns the samples
+        lost before and inside it (negative when a stride learnt now shows that the first step
+        lost fewer)."""
+        if isinstance(counters, np.ndarray):
+            if continues(self.last, self.stride, counters):
+                self.last = int(counters[-1])
+                return 0
+            counters = counters.tolist()
         if not isinstance(counters, list):
             return 0
         lost = 0

@@ -25,11 +25,13 @@ own log time and no longer counts as lost (``backfilled``).
 
 Status (``details`` of the runtime's status): current file, files written, messages and bytes per
 key, samples missing from the recorded counters per key (``lost_samples``), payloads read in bulk
-(``read_in_bulk``), and ``recorder_lost``: messages received but not written (must stay zero).
+(``read_in_bulk``), batches taken off the subscriber (``batches``), and ``recorder_lost``:
+messages received but not written (must stay zero).
 """
 
 from __future__ import annotations
 
+import bisect
 import logging
 import threading
 import time
@@ -37,6 +39,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import msgpack
+import numpy as np
 import zenoh
 
 from common import backfill, bulk_decode, bus, keys
@@ -71,16 +74,30 @@ BULK_MIN = 8
 """Payloads of one bulk kind in a batch from which they are read in one pass."""
 
 
-class _Row(NamedTuple):
-    """What the recorder needs of a one-sample payload read in bulk: kind, counter, host time."""
+class _Bulk(NamedTuple):
+    """The payloads of one key read in bulk in a batch: their indices in the batch (in arrival
+    order), counters and host times (s)."""
 
-    kind: str
-    counter: int
-    t_host_s: float
+    rows: list[int]
+    counters: np.ndarray
+    t_host_s: list[float]
 
 
 Entry = tuple[str, bytes, int]
 """One received payload: key, payload bytes, publish time (ns since the epoch)."""
+
+_UNREAD = schemas.Classified("", None, None)
+"""A payload not read yet (the bulk pass marks what it read with None)."""
+
+
+def _written(group: _Bulk, failed: set[int]) -> _Bulk:
+    """A key's bulk payloads without those that could not be written."""
+    kept = [at for at, index in enumerate(group.rows) if index not in failed]
+    return _Bulk(
+        [group.rows[at] for at in kept],
+        group.counters[np.asarray(kept, dtype=np.intp)],
+        [group.t_host_s[at] for at in kept],
+    )
 
 
 class _Stream:
@@ -122,6 +139,7 @@ class Recorder:
         self.recorder_lost = 0
         self.backfilled = 0
         self.read_in_bulk = 0
+        self.batches = 0
         self.ledgers: dict[str, backfill.GapLedger] = {}
         self.calibrations: dict[str, set[int]] = {}
         self._calibration_asked: dict[tuple[str, int], float] = {}
@@ -189,6 +207,7 @@ class Recorder:
         self._pending.clear()
         if not samples:
             return
+        self.batches += 1
         received_ns = time.time_ns()
         try:
             entries: list[Entry] = []
@@ -227,49 +246,64 @@ class Recorder:
 
     def _classify(
         self, entries: list[Entry], streams: list[_Stream]
-    ) -> list[_Row | schemas.Classified]:
-        """Each payload's kind: the one-sample imu and mag/raw payloads of a bulk kind with at
-        least BULK_MIN in the batch read in one pass, every other one by ``schemas.classify``."""
+    ) -> tuple[list[schemas.Classified | None], list[int | None], dict[str, _Bulk]]:
+        """Each payload's classification (None when read in bulk) and log time (None: none in
+        the payload), and per key the payloads read in bulk: the one-sample imu and mag/raw
+        payloads of a kind with at least BULK_MIN in the batch are read in one pass, every other
+        one by ``schemas.classify``."""
         rows_of: dict[str, list[int]] = {}
         for index, stream in enumerate(streams):
             if stream.bulk is not None:
                 rows_of.setdefault(stream.bulk, []).append(index)
-        found: list[_Row | schemas.Classified | None] = [None] * len(entries)
+        found: list[schemas.Classified | None] = [_UNREAD] * len(entries)
+        log_ns: list[int | None] = [None] * len(entries)
+        bulk: dict[str, _Bulk] = {}
         for kind, rows in rows_of.items():
             if len(rows) < BULK_MIN:
                 continue
             columns = bulk_decode.decode_columns([entries[i][1] for i in rows], kind)
-            for index, accepted, counter, t_host in zip(
-                rows,
-                columns.accepted.tolist(),
-                columns.column("counter").tolist(),
-                columns.column("t_host").tolist(),
-                strict=True,
+            accepted = columns.accepted
+            t_host = columns.column("t_host")[accepted]
+            counters = columns.column("counter")[accepted]
+            times = np.where(t_host >= 0.0, np.rint(t_host * 1e9), -1.0).astype(np.int64)
+            by_key: dict[str, list[int]] = {}
+            for at, (index, log) in enumerate(
+                zip(np.asarray(rows)[accepted].tolist(), times.tolist(), strict=True)
             ):
-                if accepted:
-                    found[index] = _Row(kind, counter, t_host)
-                    self.read_in_bulk += 1
-        return [
-            schemas.classify(entry[1]) if row is None else row
-            for entry, row in zip(entries, found, strict=True)
-        ]
+                found[index] = None
+                log_ns[index] = log if log >= 0 else None
+                by_key.setdefault(entries[index][0], []).append(at)
+            self.read_in_bulk += len(times)
+            for key, at in by_key.items():
+                picked = np.asarray(at)
+                bulk[key] = _Bulk(
+                    np.asarray(rows)[accepted][picked].tolist(),
+                    counters[picked],
+                    t_host[picked].tolist(),
+                )
+        for index, row in enumerate(found):
+            if row is _UNREAD:
+                row = found[index] = schemas.classify(entries[index][1])
+                log_ns[index] = row.log_time_ns
+        return found, log_ns, bulk
 
     def _record_many(self, entries: list[Entry], received_ns: int) -> None:
         self.received += len(entries)
-        streams = [self._stream(key) for key, _, _ in entries]
-        found = self._classify(entries, streams)
+        known = self._streams.get
+        streams = [known(key) or self._stream(key) for key, _, _ in entries]
+        found, log_ns, bulk = self._classify(entries, streams)
         records: list[rotation.Record] = []
-        for (key, payload, publish_ns), stream, row in zip(entries, streams, found, strict=True):
-            log_ns = row.log_time_ns if type(row) is schemas.Classified else None
-            if type(row) is _Row:
-                log_ns = schemas.host_time_ns(row.t_host_s)
+        schema_for = schemas.schema_for
+        for (key, payload, publish_ns), stream, row, log_time in zip(
+            entries, streams, found, log_ns, strict=True
+        ):
             stream.sequence += 1
             records.append(
                 (
                     key,
-                    schemas.schema_for(row.kind),
+                    schema_for(stream.bulk if row is None else row.kind),  # type: ignore[arg-type]
                     payload,
-                    received_ns if log_ns is None else log_ns,
+                    received_ns if log_time is None else log_time,
                     publish_ns,
                     stream.sequence & 0xFFFFFFFF,
                 )
@@ -281,27 +315,49 @@ class Recorder:
         self.recorder_lost += len(failed)
         self.written += len(entries) - len(failed)
         skip = {index for index, _ in failed}
-        runs: dict[str, list[int]] = {}
+        if skip:
+            bulk = {key: _written(group, skip) for key, group in bulk.items()}
         copies: list[rotation.Record] = []
-        for index, ((key, payload, publish_ns), stream, row) in enumerate(
-            zip(entries, streams, found, strict=True)
-        ):
-            if index in skip:
+        done = dict.fromkeys(bulk, 0)
+        for index, row in enumerate(found):
+            if row is None or index in skip:
                 continue
+            key, _, publish_ns = entries[index]
+            group = bulk.get(key)
+            if group is not None:
+                upto = bisect.bisect(group.rows, index)
+                self._after_bulk(key, group, done[key], upto, entries, copies)
+                done[key] = upto
             try:
-                if type(row) is _Row:
-                    runs.setdefault(key, []).append(row.counter)
-                    if self.foxglove.due(key, row.t_host_s):
-                        self._foxglove_copies(key, msgpack.unpackb(payload), publish_ns, copies)
-                    continue
-                self._after_write(key, stream, row, publish_ns, runs, copies)
+                self._after_write(key, streams[index], row, publish_ns, copies)
             except Exception as exc:
                 self.recorder_lost += 1
                 log.error("record_failed key=%s error=%r", key, exc, exc_info=exc)
-        for key, counters in runs.items():
-            self._count(key, self._streams[key], counters)
+        for key, group in bulk.items():
+            self._after_bulk(key, group, done[key], len(group.rows), entries, copies)
         for index, exc in self.writer.write_many(copies):
             log.error("write_failed key=%s error=%r", copies[index][0], exc)
+
+    def _after_bulk(
+        self,
+        key: str,
+        group: _Bulk,
+        start: int,
+        stop: int,
+        entries: list[Entry],
+        copies: list[rotation.Record],
+    ) -> None:
+        """Count the counters of a key's bulk payloads ``start``..``stop - 1`` and copy those
+        due for Foxglove (unpacked only then)."""
+        if stop <= start:
+            return
+        self._count(key, self._streams[key], group.counters[start:stop])
+        times = group.t_host_s[:stop]
+        at = self.foxglove.first_due(key, times, start)
+        while at < stop:
+            _, payload, publish_ns = entries[group.rows[at]]
+            self._foxglove_copies(key, msgpack.unpackb(payload), publish_ns, copies)
+            at = self.foxglove.first_due(key, times, at + 1)
 
     def _after_write(
         self,
@@ -309,18 +365,13 @@ class Recorder:
         stream: _Stream,
         found: schemas.Classified,
         publish_ns: int,
-        runs: dict[str, list[int]],
         copies: list[rotation.Record],
     ) -> None:
-        """Count, copy for Foxglove and note the fit of one payload classified alone, after the
-        counters its key's bulk rows of this batch left in ``runs``."""
+        """Count, copy for Foxglove and note the fit of one payload classified alone."""
         kind = found.kind
         if kind == schemas.RAW_KIND:
             self.raw += 1
         elif kind in schemas.COUNTER_KINDS:
-            earlier = runs.pop(key, None)
-            if earlier:
-                self._count(key, stream, earlier)
             counters = found.body.get("counter")  # type: ignore[union-attr]
             if isinstance(counters, list):
                 self._count(key, stream, [c for c in counters if type(c) is int])
@@ -329,16 +380,22 @@ class Recorder:
             if stream.fits:
                 self._note_calibration(stream.device, kind, found.body)
 
-    def _count(self, key: str, stream: _Stream, counters: list[int]) -> None:
+    def _count(self, key: str, stream: _Stream, counters: list[int] | np.ndarray) -> None:
         """Feed a stream's counters, in the order received, to its gap count and gap ledger."""
         gaps = stream.gaps
         if gaps is None:
             gaps = stream.gaps = self.lost_samples[key] = schemas.CounterGaps()
         lost = gaps.update(counters)
         if stream.recoverable:
-            if stream.ledger is None:
-                stream.ledger = self.ledgers.setdefault(key, backfill.GapLedger())
-            stream.ledger.observe(counters)
+            ledger = stream.ledger
+            if ledger is None:
+                ledger = stream.ledger = self.ledgers.setdefault(key, backfill.GapLedger())
+            if isinstance(counters, np.ndarray) and schemas.continues(
+                ledger.last, ledger.stride, counters
+            ):
+                ledger.last = int(counters[-1])
+            else:
+                ledger.observe(counters)
         if lost:
             self.lost_total += lost
             if lost > 0:
@@ -489,6 +546,7 @@ class Recorder:
             "recorder_lost": self.recorder_lost,
             "backfilled": self.backfilled,
             "read_in_bulk": self.read_in_bulk,
+            "batches": self.batches,
             "missing": {k: v.ranges() for k, v in list(self.ledgers.items()) if v.missing},
             "keys": per_key,
             "keys_recorded": len(topics),
