@@ -11,6 +11,7 @@ this process with no bus (baseline), and the ratio. The memory bound is stated a
 
     .venv/bin/python bench/bench_record.py              # about 30 s of publishing
     .venv/bin/python bench/bench_record.py --minutes 10 # the flat-memory run
+    .venv/bin/python bench/bench_record.py --recorder-root ../other-checkout  # another build
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ if TYPE_CHECKING:
 NAMESPACE = "benchrec"
 KEY = f"{NAMESPACE}/dev/bench/imu"
 RSS_BOUND_MIB = 320.0
-"""Stated bound on the recorder's resident memory, whatever the run length: interpreter, zenoh and
-numpy (85-115 MiB idle), the bounded sample queue (256 samples, each of which may hold a zenoh
-receive buffer of up to 64 KiB alive: 16 MiB), the open chunk (1 MiB) and its compressed copy,
-zenoh's own link buffers and allocator slack (measured, not derived)."""
+"""Stated bound on the recorder's resident memory, whatever the run length: interpreter, zenoh,
+numpy and numba (for the bulk reader of ``common.bulk_decode``), the bounded sample queue (1024
+samples, each of which may hold a zenoh receive buffer of up to 64 KiB alive: 64 MiB), the drained
+batch, the open chunk (1 MiB) and its compressed copy, zenoh's own link buffers and allocator slack
+(measured, not derived)."""
 
 
 def imu_payload(counter: int, t: float) -> bytes:
@@ -186,6 +188,15 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="publishing time (default 30)")
     parser.add_argument("--minutes", type=float, default=None, help="publishing time in minutes")
     parser.add_argument("--baseline-messages", type=int, default=200_000)
+    parser.add_argument(
+        "--recorder-root",
+        type=Path,
+        default=ROOT,
+        help="run the recorder from this checkout (another build, to compare in the same run)",
+    )
+    parser.add_argument(
+        "--queue", type=int, default=None, help="the recorder's --queue (default its own)"
+    )
     parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     seconds = args.minutes * 60 if args.minutes is not None else args.seconds
@@ -222,8 +233,9 @@ def main() -> int:
                 endpoint,
                 "--instance",
                 instance,
+                *(["--queue", str(args.queue)] if args.queue else []),
             ],
-            cwd=ROOT,
+            cwd=args.recorder_root,
             stderr=open(Path(tmp) / "recorder.log", "wb"),
         )
         publisher = subprocess.Popen(

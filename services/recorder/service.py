@@ -54,7 +54,7 @@ STATUS_KEYS = 32
 """Keys listed in the status details (the busiest); ``keys_recorded`` gives how many there are."""
 
 SERVICE_NAME = "recorder"
-DEFAULT_QUEUE = 256
+DEFAULT_QUEUE = 1024
 TICK_SECONDS = 0.1
 BACKFILL_PERIOD_S = 1.0
 BACKFILL_ATTEMPTS = 10
@@ -165,6 +165,7 @@ class Recorder:
             on_error=self._on_error,
             name="recorder-writer",
             flush=self.flush,
+            max_batch=self.queue,
         )
         self.service.add_closer(self._subscriber.close)
         self._ticker = threading.Thread(target=self._tick, name="recorder-chunks", daemon=True)
