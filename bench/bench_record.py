@@ -7,7 +7,8 @@ read back, and the bench checks that every message is there, in order, with no c
 
 Figures: messages/s written end to end; the recorder's resident memory (RSS) sampled every 0.5 s,
 at the start, middle and end, and its peak; the same messages classified and written to MCAP in
-this process with no bus (baseline), and the ratio. The memory bound is stated and checked.
+this process with no bus (baseline, the best of three passes), and the ratio; the CPU time of the
+recorder's and the publisher's threads. The memory bound is stated and checked.
 
     .venv/bin/python bench/bench_record.py              # about 30 s of publishing
     .venv/bin/python bench/bench_record.py --minutes 10 # the flat-memory run
@@ -145,6 +146,11 @@ def recorder_status(session: zenoh.Session, instance: str) -> tuple[int, dict] |
     return None
 
 
+BASELINE_REPEATS = 3
+"""The baseline is the best of this many passes, so that a moment of other load on a shared
+machine does not lower the bar."""
+
+
 def baseline(count: int) -> float:
     """Messages/s classified and written to MCAP in this process, no bus."""
     from services.recorder import rotation, schemas
@@ -208,8 +214,12 @@ def main() -> int:
 
     from common import bus
 
-    base = baseline(args.baseline_messages)
-    print(f"baseline (no bus, classify + MCAP write in one process): {base:,.0f} msg/s")
+    rates = [baseline(args.baseline_messages) for _ in range(BASELINE_REPEATS)]
+    base = max(rates)
+    print(
+        f"baseline (no bus, classify + MCAP write in one process): {base:,.0f} msg/s "
+        f"(best of {', '.join(f'{r:,.0f}' for r in rates)})"
+    )
 
     hub = f"tcp/127.0.0.1:{free_port()}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
