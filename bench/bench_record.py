@@ -166,6 +166,29 @@ def baseline(count: int) -> float:
         return count / (time.perf_counter() - start)
 
 
+def recorder_work_us(count: int, batch: int = 256) -> float:
+    """CPU time (us) per message of this checkout's recorder (``Recorder.record_many``: classify,
+    counters, Foxglove decimation, MCAP write) on the same messages in batches, no bus."""
+    from common import bus
+    from services.recorder import rotation
+    from services.recorder.service import Recorder
+    from services.runtime import Service
+
+    now = time.time()
+    entries = [(KEY, imu_payload(i, now), i) for i in range(count)]
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = rotation.RecordingWriter(tmp)
+        service = Service("recorder", bus.BusSettings(namespace=NAMESPACE), instance="inproc")
+        recorder = Recorder(service, writer, f"{NAMESPACE}/**")
+        recorder.record_many(entries[:batch], now)
+        start = time.process_time()
+        for first in range(batch, count, batch):
+            recorder.record_many(entries[first : first + batch], now)
+        spent = time.process_time() - start
+        writer.close()
+    return spent / (count - batch) * 1e6
+
+
 def check_files(folder: Path, expected: int) -> tuple[int, int, int]:
     """(messages, counter gaps, out-of-order) over every file of a run, in name order."""
     from common.io import mcap_reader
@@ -219,6 +242,12 @@ def main() -> int:
     print(
         f"baseline (no bus, classify + MCAP write in one process): {base:,.0f} msg/s "
         f"(best of {', '.join(f'{r:,.0f}' for r in rates)})"
+    )
+
+    work = min(recorder_work_us(args.baseline_messages // 2) for _ in range(BASELINE_REPEATS))
+    print(
+        f"recorder work in process (this checkout, batches of 256, no bus): {work:.2f} us CPU "
+        "per message (best of 3)"
     )
 
     hub = f"tcp/127.0.0.1:{free_port()}"
