@@ -234,8 +234,9 @@ def test_write_many_keeps_order_across_chunks_and_files(tmp_path):
     writer.close()
     assert len(writer.files) > 2 and all(f.chunks > 1 for f in writer.files[:-1])
     seen = []
-    for path in sorted(tmp_path.glob("*.mcap")):
-        reader = mcap_reader.RecordingReader(path)
+    assert sorted(f.path for f in writer.files) == sorted(tmp_path.glob("*.mcap"))
+    for stats in writer.files:  # in the order written (names opened in one ms take a suffix)
+        reader = mcap_reader.RecordingReader(stats.path)
         seen += [(m.topic, m.data, m.log_time_ns, m.sequence) for m in reader.messages()]
         assert reader.result.complete, reader.result.reason
     assert seen == [(topic, data, log, seq) for topic, _, data, log, _, seq in records]
