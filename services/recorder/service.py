@@ -152,11 +152,14 @@ class Recorder:
         self._ticker: threading.Thread | None = None
 
     def start(self) -> None:
-        """Subscribe and start the chunk timer; the service must be started."""
+        """Load the bulk reader's compiled code (so that no sample waits for it), subscribe and
+        start the chunk timer; the service must be started."""
         assert self.service.session is not None
         self.service.add_closer(self.publish_counters)
         self.service.add_closer(self.writer.close)
         self.service.add_details(self.details)
+        for kind in set(BULK_KINDS.values()):
+            bulk_decode.decode_columns([], kind)
         self._subscriber = bus.ChannelSubscriber(
             self.service.session,
             self.key_expr,
