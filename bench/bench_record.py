@@ -7,10 +7,12 @@ read back, and the bench checks that every message is there, in order, with no c
 
 Figures: messages/s written end to end; the recorder's resident memory (RSS) sampled every 0.5 s,
 at the start, middle and end, and its peak; the same messages classified and written to MCAP in
-this process with no bus (baseline), and the ratio. The memory bound is stated and checked.
+this process with no bus (baseline, the best of three passes), and the ratio; the CPU time of the
+recorder's and the publisher's threads. The memory bound is stated and checked.
 
     .venv/bin/python bench/bench_record.py              # about 30 s of publishing
     .venv/bin/python bench/bench_record.py --minutes 10 # the flat-memory run
+    .venv/bin/python bench/bench_record.py --recorder-root ../other-checkout  # another build
 """
 
 from __future__ import annotations
@@ -38,10 +40,11 @@ if TYPE_CHECKING:
 NAMESPACE = "benchrec"
 KEY = f"{NAMESPACE}/dev/bench/imu"
 RSS_BOUND_MIB = 320.0
-"""Stated bound on the recorder's resident memory, whatever the run length: interpreter, zenoh and
-numpy (85-115 MiB idle), the bounded sample queue (256 samples, each of which may hold a zenoh
-receive buffer of up to 64 KiB alive: 16 MiB), the open chunk (1 MiB) and its compressed copy,
-zenoh's own link buffers and allocator slack (measured, not derived)."""
+"""Stated bound on the recorder's resident memory, whatever the run length: interpreter, zenoh,
+numpy and numba (for the bulk reader of ``common.bulk_decode``), the bounded sample queue (1024
+samples, each of which may hold a zenoh receive buffer of up to 64 KiB alive: 64 MiB), the drained
+batch, the open chunk (1 MiB) and its compressed copy, zenoh's own link buffers and allocator slack
+(measured, not derived)."""
 
 
 def imu_payload(counter: int, t: float) -> bytes:
@@ -111,15 +114,41 @@ def rss_mib(pid: int) -> tuple[float, float]:
     return values.get("VmRSS", 0.0), values.get("VmHWM", 0.0)
 
 
-def recorder_written(session: zenoh.Session, instance: str) -> int | None:
-    """Messages the recorder INSTANCE says it has written, or None when it does not answer."""
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU time (user + system, s) of a process's threads, summed per thread name, from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # the thread ended
+            continue
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_between(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    """CPU seconds per thread name spent between two ``thread_cpu_s`` readings."""
+    return {name: after[name] - before.get(name, 0.0) for name in after}
+
+
+def recorder_status(session: zenoh.Session, instance: str) -> tuple[int, dict] | None:
+    """Messages the recorder INSTANCE says it has written and its status details, or None when
+    it does not answer."""
     from common import bus, keys, messages
 
     for reply in session.get(keys.status(NAMESPACE, "recorder", instance), timeout=2.0):
         if reply.ok is not None:
             status = messages.decode(bus.sample_bytes(reply.ok), "status")
-            return status.counters.get("written", 0)
+            return status.counters.get("written", 0), status.details or {}
     return None
+
+
+BASELINE_REPEATS = 3
+"""The baseline is the best of this many passes, so that a moment of other load on a shared
+machine does not lower the bar."""
 
 
 def baseline(count: int) -> float:
@@ -135,6 +164,29 @@ def baseline(count: int) -> float:
             writer.write(KEY, schemas.schema_for(found.kind), payload, found.log_time_ns or i, i)
         writer.close()
         return count / (time.perf_counter() - start)
+
+
+def recorder_work_us(count: int, batch: int = 256) -> float:
+    """CPU time (us) per message of this checkout's recorder (``Recorder.record_many``: classify,
+    counters, Foxglove decimation, MCAP write) on the same messages in batches, no bus."""
+    from common import bus
+    from services.recorder import rotation
+    from services.recorder.service import Recorder
+    from services.runtime import Service
+
+    now = time.time()
+    entries = [(KEY, imu_payload(i, now), i) for i in range(count)]
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = rotation.RecordingWriter(tmp)
+        service = Service("recorder", bus.BusSettings(namespace=NAMESPACE), instance="inproc")
+        recorder = Recorder(service, writer, f"{NAMESPACE}/**")
+        recorder.record_many(entries[:batch], now)
+        start = time.process_time()
+        for first in range(batch, count, batch):
+            recorder.record_many(entries[first : first + batch], now)
+        spent = time.process_time() - start
+        writer.close()
+    return spent / (count - batch) * 1e6
 
 
 def check_files(folder: Path, expected: int) -> tuple[int, int, int]:
@@ -165,6 +217,15 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=30.0, help="publishing time (default 30)")
     parser.add_argument("--minutes", type=float, default=None, help="publishing time in minutes")
     parser.add_argument("--baseline-messages", type=int, default=200_000)
+    parser.add_argument(
+        "--recorder-root",
+        type=Path,
+        default=ROOT,
+        help="run the recorder from this checkout (another build, to compare in the same run)",
+    )
+    parser.add_argument(
+        "--queue", type=int, default=None, help="the recorder's --queue (default its own)"
+    )
     parser.add_argument("--publish", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     seconds = args.minutes * 60 if args.minutes is not None else args.seconds
@@ -176,8 +237,18 @@ def main() -> int:
 
     from common import bus
 
-    base = baseline(args.baseline_messages)
-    print(f"baseline (no bus, classify + MCAP write in one process): {base:,.0f} msg/s")
+    rates = [baseline(args.baseline_messages) for _ in range(BASELINE_REPEATS)]
+    base = max(rates)
+    print(
+        f"baseline (no bus, classify + MCAP write in one process): {base:,.0f} msg/s "
+        f"(best of {', '.join(f'{r:,.0f}' for r in rates)})"
+    )
+
+    work = min(recorder_work_us(args.baseline_messages // 2) for _ in range(BASELINE_REPEATS))
+    print(
+        f"recorder work in process (this checkout, batches of 256, no bus): {work:.2f} us CPU "
+        "per message (best of 3)"
+    )
 
     hub = f"tcp/127.0.0.1:{free_port()}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -201,8 +272,9 @@ def main() -> int:
                 endpoint,
                 "--instance",
                 instance,
+                *(["--queue", str(args.queue)] if args.queue else []),
             ],
-            cwd=ROOT,
+            cwd=args.recorder_root,
             stderr=open(Path(tmp) / "recorder.log", "wb"),
         )
         publisher = subprocess.Popen(
@@ -213,8 +285,12 @@ def main() -> int:
         )
         samples: list[tuple[float, float]] = []
         started = time.monotonic()
+        cpu_start = {"recorder": thread_cpu_s(recorder.pid), "publisher": {}}
         try:
             while publisher.poll() is None:
+                if not cpu_start["publisher"]:
+                    cpu_start["publisher"] = thread_cpu_s(publisher.pid)
+                cpu_publisher = thread_cpu_s(publisher.pid)
                 samples.append((time.monotonic() - started, rss_mib(recorder.pid)[0]))
                 time.sleep(0.5)
             report = json.loads(publisher.stdout.read().splitlines()[0])
@@ -223,12 +299,16 @@ def main() -> int:
                 return 1
             sent = report["sent"]
             deadline = time.monotonic() + 120
-            while (recorder_written(session, instance) or 0) < sent:
+            while (status := recorder_status(session, instance) or (0, {}))[0] < sent:
                 if time.monotonic() > deadline:
                     break
                 time.sleep(0.05)
             drained = time.monotonic()
             peak = rss_mib(recorder.pid)[1]
+            cpu = {
+                "recorder": cpu_between(cpu_start["recorder"], thread_cpu_s(recorder.pid)),
+                "publisher": cpu_between(cpu_start["publisher"], cpu_publisher),
+            }
         finally:
             recorder.send_signal(signal.SIGTERM)
             recorder.wait(timeout=60)
@@ -255,6 +335,20 @@ def main() -> int:
         else f"throughput: {rate:,.0f} msg/s WITH LOSS"
     )
     print(f"ratio to baseline: {rate / base:.2f}")
+    details = status[1]
+    if details.get("batches"):
+        print(
+            f"recorder batches: {details['batches']:,}, {seen / details['batches']:.1f} messages "
+            f"per batch; {details.get('read_in_bulk', 0):,} payloads read in bulk"
+        )
+    span = drained - report["start"]
+    for role, threads in cpu.items():
+        busiest = sorted(threads.items(), key=lambda item: -item[1])[:4]
+        print(
+            f"{role} CPU over the run: {sum(threads.values()) / span * 100:.0f} % of a core "
+            f"({sum(threads.values()) / seen * 1e6:.1f} us per message); busiest threads "
+            + ", ".join(f"{name} {t / span * 100:.0f} %" for name, t in busiest)
+        )
     if samples:
         tenth = max(1, len(samples) // 10)
         trace = ", ".join(f"{t:.0f}s {rss:.0f}" for t, rss in samples[::tenth])

@@ -218,16 +218,33 @@ class FoxgloveConverter:
         self._segments: dict[str, int] = {}
         self._last_sensor_t: dict[str, float] = {}
 
-    def _due(self, key: str, t_host: Any) -> bool:
-        """Whether a sensor sample at host time ``t_host`` is due on ``key`` (the first, one at
-        least sensor_interval_s after the last converted, or one after time went backwards)."""
-        if type(t_host) is not float:
+    def due(self, key: str, t_host: Any) -> bool:
+        """Whether a sensor sample at host time ``t_host`` (s) is due on ``key`` (the first, one
+        at least sensor_interval_s after the last converted, one after time went backwards, or
+        one without a numeric time); one that is not is counted in ``decimated``."""
+        if type(t_host) not in (float, int):
             return True
         last = self._last_sensor_t.get(key)
         if last is not None and 0.0 <= t_host - last < self.sensor_interval_s - TIME_SLACK_S:
             self.decimated += 1
             return False
         return True
+
+    def first_due(self, key: str, times: list[float], start: int = 0) -> int:
+        """The index of the first sample of ``times`` (host times, s) from ``start`` that is due
+        on ``key`` (``due``), ``len(times)`` when none is; those before it are counted in
+        ``decimated``."""
+        last = self._last_sensor_t.get(key)
+        if last is None:
+            return start if start < len(times) else len(times)
+        window = self.sensor_interval_s - TIME_SLACK_S
+        for at in range(start, len(times)):
+            t_host = times[at]
+            if type(t_host) not in (float, int) or not 0.0 <= t_host - last < window:
+                self.decimated += at - start
+                return at
+        self.decimated += len(times) - start
+        return len(times)
 
     def convert(self, key: str, body: dict[str, Any]) -> list[FoxgloveMessage]:
         """The Foxglove messages of one payload map received on bus ``key`` (empty for status
@@ -243,7 +260,7 @@ class FoxgloveConverter:
             points: list[dict[str, float]] = []
             times = body.get("t_host") if kind != "pose" else None
             for k in range(n):
-                if isinstance(times, list) and k < len(times) and not self._due(key, times[k]):
+                if isinstance(times, list) and k < len(times) and not self.due(key, times[k]):
                     continue
                 try:
                     out.extend(convert(key, body, k, points))

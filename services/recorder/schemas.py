@@ -18,6 +18,7 @@ from functools import cache
 from typing import Any, NamedTuple
 
 import msgpack
+import numpy as np
 
 from common import messages
 from common.backfill import CounterStride
@@ -108,10 +109,24 @@ def classify(payload: bytes) -> Classified:
 def _first_host_time_ns(t_host: Any) -> int | None:
     if not isinstance(t_host, list) or not t_host:
         return None
-    first = t_host[0]
-    if type(first) not in (float, int) or not math.isfinite(first) or first < 0:
+    return host_time_ns(t_host[0])
+
+
+def host_time_ns(t_s: Any) -> int | None:
+    """A host time in s since the Unix epoch as a log time in ns; None unless it is a finite,
+    non-negative number."""
+    if type(t_s) not in (float, int) or not math.isfinite(t_s) or t_s < 0:
         return None
-    return int(round(first * 1e9))
+    return int(round(t_s * 1e9))
+
+
+def continues(last: int | None, stride: CounterStride, counters: np.ndarray) -> bool:
+    """Whether ``counters`` go on from ``last`` by the stride learnt (from two steps or more) at
+    every step: nothing lost, nothing new to learn, so only the last counter is to be kept."""
+    if last is None or stride.steps < 2 or counters.size == 0:
+        return False
+    step = stride.value
+    return int(counters[0]) - last == step and bool((np.diff(counters) == step).all())
 
 
 class CounterGaps:
@@ -135,8 +150,14 @@ class CounterGaps:
         self._first_lost = 0
 
     def update(self, counters: Any) -> int:
-        """Feed one block's counter column; returns the samples lost before and inside it
-        (negative when a stride learnt now shows that the first step lost fewer)."""
+        """Feed one block's counter column (a list, or an integer array); returns the samples
+        lost before and inside it (negative when a stride learnt now shows that the first step
+        lost fewer)."""
+        if isinstance(counters, np.ndarray):
+            if continues(self.last, self.stride, counters):
+                self.last = int(counters[-1])
+                return 0
+            counters = counters.tolist()
         if not isinstance(counters, list):
             return 0
         lost = 0
