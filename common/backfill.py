@@ -155,6 +155,15 @@ class CounterStride:
         """Learn again (the device restarted, perhaps with another output configuration)."""
         self.__init__()
 
+    def continues(self, last: int | None, counters: np.ndarray) -> bool:
+        """Whether ``counters`` go on from ``last`` by the stride learnt (from two steps or
+        more) at every step: nothing lost, nothing new to learn, so only the last counter is to
+        be kept."""
+        if last is None or self.steps < 2 or counters.size == 0:
+            return False
+        step = self.value
+        return int(counters[0]) - last == step and bool((np.diff(counters) == step).all())
+
 
 class GapLedger:
     """The counter ranges one stream misses, fed with each block's counters as it arrives.
@@ -175,6 +184,9 @@ class GapLedger:
 
     def observe(self, counters: Iterable[int]) -> list[tuple[int, int]]:
         """Counters in the order received; the ranges this block opened."""
+        if isinstance(counters, np.ndarray) and self.stride.continues(self.last, counters):
+            self.last = int(counters[-1])
+            return []
         opened: list[tuple[int, int]] = []
         last = self.last
         for value in counters:

@@ -62,6 +62,17 @@ def test_ledger_opens_ranges_for_gaps_and_fill_closes_them():
     assert ledger.missing == 0 and ledger.filled == 6 and ledger.opened == 6
 
 
+def test_ledger_takes_counter_arrays_as_it_takes_lists():
+    """An array that goes on by the learnt stride only moves the last counter; any other array
+    opens the ranges its list would."""
+    arrays, lists = backfill.GapLedger(), backfill.GapLedger()
+    for block in ([0, 4, 8], [12, 16], [20, 24, 28], [40, 44], [36], [48]):
+        assert arrays.observe(np.array(block)) == lists.observe(block)
+        assert (arrays.last, arrays.stride.value) == (lists.last, lists.stride.value)
+        assert arrays.ranges() == lists.ranges() and arrays.opened == lists.opened
+    assert arrays.ranges() == [(37, 47)] and arrays.forgotten == 2
+
+
 def test_ledger_of_a_stream_on_every_fourth_counter_opens_ranges_for_its_own_samples_only():
     ledger = backfill.GapLedger()
     assert ledger.observe([0]) == []

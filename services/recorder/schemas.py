@@ -120,15 +120,6 @@ def host_time_ns(t_s: Any) -> int | None:
     return int(round(t_s * 1e9))
 
 
-def continues(last: int | None, stride: CounterStride, counters: np.ndarray) -> bool:
-    """Whether ``counters`` go on from ``last`` by the stride learnt (from two steps or more) at
-    every step: nothing lost, nothing new to learn, so only the last counter is to be kept."""
-    if last is None or stride.steps < 2 or counters.size == 0:
-        return False
-    step = stride.value
-    return int(counters[0]) - last == step and bool((np.diff(counters) == step).all())
-
-
 class CounterGaps:
     """Samples missing from one key's stream, from its unwrapped packet ``counter`` column.
 
@@ -154,7 +145,7 @@ class CounterGaps:
         lost before and inside it (negative when a stride learnt now shows that the first step
         lost fewer)."""
         if isinstance(counters, np.ndarray):
-            if continues(self.last, self.stride, counters):
+            if self.stride.continues(self.last, counters):
                 self.last = int(counters[-1])
                 return 0
             counters = counters.tolist()

@@ -394,12 +394,7 @@ class Recorder:
             ledger = stream.ledger
             if ledger is None:
                 ledger = stream.ledger = self.ledgers.setdefault(key, backfill.GapLedger())
-            if isinstance(counters, np.ndarray) and schemas.continues(
-                ledger.last, ledger.stride, counters
-            ):
-                ledger.last = int(counters[-1])
-            else:
-                ledger.observe(counters)
+            ledger.observe(counters)
         if lost:
             self.lost_total += lost
             if lost > 0:
