@@ -222,13 +222,7 @@ class FoxgloveConverter:
         """Whether a sensor sample at host time ``t_host`` (s) is due on ``key`` (the first, one
         at least sensor_interval_s after the last converted, one after time went backwards, or
         one without a numeric time); one that is not is counted in ``decimated``."""
-        if type(t_host) not in (float, int):
-            return True
-        last = self._last_sensor_t.get(key)
-        if last is not None and 0.0 <= t_host - last < self.sensor_interval_s - TIME_SLACK_S:
-            self.decimated += 1
-            return False
-        return True
+        return self.first_due(key, [t_host]) == 0
 
     def first_due(self, key: str, times: list[float], start: int = 0) -> int:
         """The index of the first sample of ``times`` (host times, s) from ``start`` that is due

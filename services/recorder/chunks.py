@@ -141,27 +141,13 @@ class ChunkedFileWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        """Append one Message record to the open chunk."""
-        offset = self._size
-        head = _MESSAGE_HEAD.pack(
-            Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time, publish_time
+        """Append one Message record to the open chunk (``add_many`` of one record); one whose
+        fields do not fit a Message record raises."""
+        failed = self.add_many(
+            [(None, None, data, log_time, publish_time, sequence)], [channel_id], 0
         )
-        self._parts.append(head)
-        self._parts.append(data)
-        self._size = offset + len(head) + len(data)
-        index = self._index.get(channel_id)
-        if index is None:
-            index = self._index[channel_id] = []
-        index.append(log_time)
-        index.append(offset)
-        self.channel_counts[channel_id] += 1
-        if self._chunk_messages == 0:
-            self._chunk_start = self._chunk_end = log_time
-        elif log_time < self._chunk_start:
-            self._chunk_start = log_time
-        elif log_time > self._chunk_end:
-            self._chunk_end = log_time
-        self._chunk_messages += 1
+        if failed:
+            raise failed[0][1]
 
     def add_many(
         self, records: Sequence[tuple], channel_ids: Sequence[int], start: int

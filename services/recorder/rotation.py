@@ -126,24 +126,11 @@ class RecordingWriter:
         publish_time_ns: int,
         sequence: int = 0,
     ) -> None:
-        """Append one message on the channel (topic, schema)."""
-        with self._lock:
-            now = time.monotonic()
-            file = self._file
-            if file is None or now >= self._file_deadline:
-                file = self._next_file(now)
-            channel = self._channels.get((topic, schema.name))
-            if channel is None:
-                channel = self._register(file, topic, schema)
-            if file.pending_messages == 0:
-                self._chunk_deadline = now + self.chunk_seconds
-            file.add_message(channel[0], log_time_ns, data, publish_time_ns, sequence)
-            counters = channel[1]
-            counters.messages += 1
-            counters.bytes += len(data)
-            self.messages += 1
-            if file.pending_bytes >= self.chunk_bytes or now >= self._chunk_deadline:
-                self._close_chunk()
+        """Append one message on the channel (topic, schema) (``write_many`` of one record);
+        what it could not write raises."""
+        failed = self.write_many([(topic, schema, data, log_time_ns, publish_time_ns, sequence)])
+        if failed:
+            raise failed[0][1]
 
     def write_many(self, records: Sequence[Record]) -> list[tuple[int, Exception]]:
         """Append ``records`` in order under one lock and one clock reading, as ``write`` would
