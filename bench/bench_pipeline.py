@@ -37,6 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import zenoh  # noqa: E402
+from procstat import cpu_s, thread_cpu_s  # noqa: E402
 
 from common import bus, keys, messages  # noqa: E402
 from common.calibration import Calibration  # noqa: E402
@@ -51,7 +52,6 @@ BEHIND_LIMIT_S = 0.05
 WARMUP_S = 2.0
 FLOOR_S = 5.0
 FLOOR_LABEL = "bus floor (imu only, measured alone)"
-CLOCK_HZ = os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:
@@ -60,31 +60,19 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far."""
-    with open(f"/proc/{pid}/stat") as stat:
-        fields = stat.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLOCK_HZ
-
-
 THREAD_GROUPS = (("rx", "zenoh rx"), ("tx", "zenoh tx"), ("net", "zenoh other"),
                  ("acc", "zenoh other"), ("app", "zenoh other"))  # fmt: skip
 """zenoh's runtime threads by the start of their name; every other thread (named after the
 interpreter) runs Python."""
 
 
-def thread_cpu_s(pid: int) -> dict[str, float]:
+def thread_group_cpu_s(pid: int) -> dict[str, float]:
     """User + system CPU seconds of a process so far by thread group (THREAD_GROUPS, else
     python); threads that ended are not counted."""
     groups: dict[str, float] = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            name = (task / "comm").read_text().strip()
-            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
+    for name, spent in thread_cpu_s(pid).items():
         group = next((g for prefix, g in THREAD_GROUPS if name.startswith(prefix + "-")), "python")
-        groups[group] = groups.get(group, 0.0) + (int(fields[11]) + int(fields[12])) / CLOCK_HZ
+        groups[group] = groups.get(group, 0.0) + spent
     return groups
 
 
@@ -487,11 +475,11 @@ def run_config(
             time.sleep(0.5 + WARMUP_S)
             pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid}
             before = {label: cpu_s(pid) for label, pid in pids.items()}
-            threads_before = {label: thread_cpu_s(pid) for label, pid in procs_pids(procs)}
+            threads_before = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_start = time.time()
             time.sleep(seconds)
             after = {label: cpu_s(pid) for label, pid in pids.items()}
-            threads_after = {label: thread_cpu_s(pid) for label, pid in procs_pids(procs)}
+            threads_after = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_end = time.time()
             publisher.wait(seconds + 120)
             settle_started = time.monotonic()

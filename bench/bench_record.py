@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import msgpack  # noqa: E402
+from procstat import thread_cpu_s  # noqa: E402
 
 if TYPE_CHECKING:
     import zenoh
@@ -112,21 +113,6 @@ def rss_mib(pid: int) -> tuple[float, float]:
             if name in ("VmRSS", "VmHWM"):
                 values[name] = int(rest.split()[0]) / 1024
     return values.get("VmRSS", 0.0), values.get("VmHWM", 0.0)
-
-
-def thread_cpu_s(pid: int) -> dict[str, float]:
-    """CPU time (user + system, s) of a process's threads, summed per thread name, from /proc."""
-    tick = os.sysconf("SC_CLK_TCK")
-    out: dict[str, float] = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            stat = (task / "stat").read_text()
-        except OSError:  # the thread ended
-            continue
-        name = stat[stat.index("(") + 1 : stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2 :].split()
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
-    return out
 
 
 def cpu_between(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:

@@ -1,0 +1,33 @@
+"""CPU time of a running process and of its threads, from /proc (Linux), for the benches."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+CLOCK_HZ = os.sysconf("SC_CLK_TCK")
+
+
+def _stat_cpu_s(stat: str) -> float:
+    """User + system CPU seconds from the text of a /proc ``stat`` file."""
+    fields = stat.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_HZ
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    return _stat_cpu_s(Path(f"/proc/{pid}/stat").read_text())
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """User + system CPU seconds of a process's threads so far, summed per thread name;
+    threads that ended are not counted."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            name = (task / "comm").read_text().strip()
+            spent = _stat_cpu_s((task / "stat").read_text())
+        except OSError:
+            continue
+        out[name] = out.get(name, 0.0) + spent
+    return out
