@@ -369,12 +369,20 @@ def settled_statuses(session: zenoh.Session, names: dict, quiet_s: float = 1.5) 
     return found
 
 
+def sends_between(sent: np.ndarray, start: float, end: float, block: int = 1) -> tuple[int, int]:
+    """The imu and mag/raw messages the publisher put between Unix times ``start`` and ``end``
+    (``sent``: the send time of each device's imu samples; a mag sample every fourth)."""
+    imu = int(np.sum((sent >= start) & (sent <= end))) // max(block, 1)
+    mag = int(np.sum((sent[:, ::4] >= start) & (sent[:, ::4] <= end)))
+    return imu, mag
+
+
 def bus_floor(
     endpoint: str, n: int, rate: float, seconds: float, folder: Path, block: int = 1
-) -> float:
+) -> tuple[float, float]:
     """CPU (cores) of a process that only takes the fleet's imu off the bus, measured over
     ``seconds`` with nothing else subscribed, before the services start (so that it takes no
-    CPU from them)."""
+    CPU from them); and the imu messages per second it took meanwhile."""
     floor = subprocess.Popen(
         [sys.executable, __file__, "--floor", "--endpoint", endpoint], cwd=ROOT,
         start_new_session=True,
@@ -388,13 +396,14 @@ def bus_floor(
             cwd=ROOT, start_new_session=True,
         )  # fmt: skip
         time.sleep(0.5 + WARMUP_S)
-        before = cpu_s(floor.pid)
+        before, start = cpu_s(floor.pid), time.time()
         time.sleep(seconds)
-        used = (cpu_s(floor.pid) - before) / seconds
+        used, end = (cpu_s(floor.pid) - before) / seconds, time.time()
         publisher.wait(seconds + 120)
     finally:
         stop(floor)
-    return used
+    imu, _ = sends_between(np.load(folder / "floor-sent.npy"), start, end, block)
+    return used, imu / (end - start)
 
 
 def run_config(
@@ -420,7 +429,7 @@ def run_config(
     procs["router"] = magstep("router", "--listen", endpoint, log=folder / "router.log")
     time.sleep(0.5)
     try:
-        floor_cpu = bus_floor(endpoint, n, rate, min(seconds, FLOOR_S), folder, block)
+        floor_cpu, floor_rate = bus_floor(endpoint, n, rate, min(seconds, FLOOR_S), folder, block)
     except BaseException:
         stop(procs["router"])
         raise
@@ -492,6 +501,12 @@ def run_config(
     sent = np.load(folder / "sent.npy")
     result["cpu"] = {label: (after[label] - before[label]) / seconds for label in after}
     result["cpu"][FLOOR_LABEL] = floor_cpu
+    imu_msgs, mag_msgs = sends_between(sent, window_start, window_end, block)
+    result["budget"] = bus_budget(
+        n, k, rate, block,
+        publisher_us=1e6 * result["cpu"]["publisher"] * seconds / max(imu_msgs + mag_msgs, 1),
+        receiver_us=1e6 * floor_cpu / max(floor_rate, 1e-9),
+    )  # fmt: skip
     result["threads"] = {
         label: {
             group: (spent - threads_before[label].get(group, 0.0)) / seconds
@@ -552,6 +567,28 @@ def run_config(
     return result
 
 
+def bus_budget(
+    n: int, k: int, rate: float, block: int, publisher_us: float, receiver_us: float
+) -> dict:
+    """What the bus alone takes at the full rate (n devices' imu at ``rate`` Hz in blocks of
+    ``block``, mag/raw at a quarter of it): the publisher's puts at ``publisher_us`` CPU µs
+    per message (measured in the run) and k receivers that each take every imu message at
+    ``receiver_us`` (the floor); what is left of the machine for the services' own work, in
+    all and per imu sample. Cores, not %."""
+    imu_rate, mag_rate = n * rate / block, n * rate / 4
+    publisher = publisher_us * 1e-6 * (imu_rate + mag_rate)
+    receivers = k * receiver_us * 1e-6 * imu_rate
+    left = (os.cpu_count() or 1) - publisher - receivers
+    return {
+        "publisher_us": publisher_us,
+        "receiver_us": receiver_us,
+        "publisher": publisher,
+        "receivers": receivers,
+        "left": left,
+        "left_us_per_sample": 1e6 * left / (n * rate),
+    }
+
+
 def print_result(r: dict) -> None:
     p50, p99 = r["latency_ms"]
     lost = " ".join(f"{k}={v}" for k, v in r["lost"].items())
@@ -575,6 +612,12 @@ def print_result(r: dict) -> None:
           f"(~{rate:.0f} imu msg/s)")  # fmt: skip
     cal = r["cpu"]["calibration"]
     print(f"          calibration {100 * cal / r['n']:.2f}% of a core per device (correcting)")
+    b = r["budget"]
+    print(f"          the bus alone at the full rate: the publisher {100 * b['publisher']:.0f}% "
+          f"({b['publisher_us']:.1f} us per message) + {r['k']} receiver(s) of every imu message "
+          f"{100 * b['receivers']:.0f}% ({b['receiver_us']:.1f} us each); left of the machine for "
+          f"the services' own work {100 * b['left']:.0f}% = {b['left_us_per_sample']:.1f} us CPU "
+          "per imu sample")  # fmt: skip
 
 
 def profile_top(folder: Path, entries: int) -> None:

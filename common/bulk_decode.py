@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -49,7 +49,9 @@ class _Table:
     type_bytes: np.ndarray
     n_floats: int
     n_ints: int
-    pattern_bits: np.ndarray
+    columns: dict[str, tuple[bool, int, int]]
+    """Each per-sample column by name: stored as float, its first slot, its width (0: one
+    value per sample)."""
 
 
 def _table(kind: str) -> _Table:
@@ -94,7 +96,11 @@ def _table(kind: str) -> _Table:
         type_bytes=np.frombuffer(kind.encode(), dtype=np.uint8).copy(),
         n_floats=sizes["float"],
         n_ints=sizes["int"] + sizes["str"],
-        pattern_bits=np.left_shift(1, np.arange(len(rows), dtype=np.int64)),
+        columns={
+            row[0]: (bool(key[KEY_FLOAT]), int(key[KEY_SLOT]), int(key[KEY_WIDTH]))
+            for row, key in zip(rows, keys, strict=True)
+            if key[KEY_ROLE] == ROLE_COLUMN
+        },
     )
 
 
@@ -207,21 +213,24 @@ def _skip(buf, i, end):
 
 
 @numba.njit(cache=True)
-def _parse(buf, ends, keys, bound, key_bytes, type_bytes, flags, floats, ints):
-    """Parse the payloads ending at ``ends`` in ``buf``; per payload p: flags[p, 0] accepted,
-    flags[p, 1 + k] key k present; its float columns in floats[p], integers then string
-    (start, length) pairs in ints[p]."""
+def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints, patterns):
+    """Parse the payloads of ``lengths`` bytes each, one after another in ``buf``; per payload
+    p: flags[p, 0] accepted, flags[p, 1 + k] key k present (also as bit k of patterns[p]); its
+    float columns in floats[p], integers then string (start, length) pairs in ints[p]. Returns
+    how many were accepted."""
     bits8 = np.zeros(8, dtype=np.uint8)
     bits4 = np.zeros(4, dtype=np.uint8)
     as_f8 = bits8.view(np.float64)
     as_f4 = bits4.view(np.float32)
     n_keys = len(keys)
     start = 0
-    for p in range(len(ends)):
-        end = ends[p]
+    accepted = 0
+    for p in range(len(lengths)):
+        end = start + lengths[p]
         i = start
         start = end
         flags[p, :] = False
+        patterns[p] = 0
         if i >= end or not (0x80 <= buf[i] <= 0x8F):
             continue
         entries = buf[i] & 0x0F
@@ -310,28 +319,48 @@ def _parse(buf, ends, keys, bound, key_bytes, type_bytes, flags, floats, ints):
                     break
         if not good or i != end:
             continue
+        pattern = np.int64(0)
         for q in range(n_keys):
-            if keys[q, KEY_REQUIRED] and not flags[p, 1 + q]:
+            if flags[p, 1 + q]:
+                pattern |= np.int64(1) << q
+            elif keys[q, KEY_REQUIRED]:
                 good = False
+        patterns[p] = pattern
         flags[p, 0] = good
+        if good:
+            accepted += 1
+    return accepted
 
 
 _TABLES = {kind: _table(kind) for kind in KINDS}
 
 
-@dataclass(frozen=True)
 class Columns:
     """The columns of a batch of payloads of one kind; rows of payloads not ``accepted`` hold
     nothing (give those to ``messages.decode``)."""
 
-    kind: str
-    flags: np.ndarray
-    floats: np.ndarray
-    ints: np.ndarray
-    buffer: bytes
-    patterns: np.ndarray
-    """Per payload, which fields it carries, as the bits of one integer."""
-    _contiguous: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
+    __slots__ = ("kind", "flags", "floats", "ints", "buffer", "patterns", "all_accepted", "_made")
+
+    def __init__(
+        self,
+        kind: str,
+        flags: np.ndarray,
+        floats: np.ndarray,
+        ints: np.ndarray,
+        buffer: bytes,
+        patterns: np.ndarray,
+        all_accepted: bool,
+    ) -> None:
+        self.kind = kind
+        self.flags = flags
+        self.floats = floats
+        self.ints = ints
+        self.buffer = buffer
+        self.patterns = patterns
+        """Per payload, which fields it carries, as the bits of one integer."""
+        self.all_accepted = all_accepted
+        """Whether every payload was read here."""
+        self._made: dict[str, np.ndarray] = {}
 
     @property
     def accepted(self) -> np.ndarray:
@@ -344,19 +373,22 @@ class Columns:
 
     def column(self, name: str) -> np.ndarray:
         """A per-sample column: (payloads,) or (payloads, width), the dtype of its field."""
-        key = self._key(name)
-        if key[KEY_ROLE] != ROLE_COLUMN:
+        found = _TABLES[self.kind].columns.get(name)
+        if found is None:
             raise KeyError(f"{name!r} is not a column of {self.kind!r}")
-        store = self.floats if key[KEY_FLOAT] else self.ints
-        first, width = int(key[KEY_SLOT]), int(key[KEY_WIDTH])
+        is_float, first, width = found
+        store = self.floats if is_float else self.ints
         return store[:, first] if width == 0 else store[:, first : first + width]
 
     def contiguous(self, name: str) -> np.ndarray:
         """``column(name)`` as a C-contiguous array, made once: a run of rows of it is a
-        C-contiguous slice."""
-        array = self._contiguous.get(name)
+        C-contiguous slice. (The column of one payload is one already.)"""
+        array = self._made.get(name)
         if array is None:
-            array = self._contiguous[name] = np.ascontiguousarray(self.column(name))
+            array = self.column(name)
+            if len(array) > 1:
+                array = np.ascontiguousarray(array)
+            self._made[name] = array
         return array
 
     def has(self, name: str) -> np.ndarray:
@@ -426,17 +458,18 @@ def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
         raise ValueError(f"{kind!r} is not read in bulk; one of {', '.join(KINDS)}")
     table = _TABLES[kind]
     count = len(payloads)
-    buffer = b"".join(payloads)
-    ends = np.cumsum(np.fromiter(map(len, payloads), dtype=np.int64, count=count))
+    buffer = bytes(payloads[0]) if count == 1 else b"".join(payloads)
+    lengths = np.array([len(buffer)] if count == 1 else [len(p) for p in payloads], np.int64)
     flags = np.empty((count, 1 + len(table.names)), dtype=np.bool_)
     floats = np.empty((count, table.n_floats))
     ints = np.empty((count, table.n_ints), dtype=np.int64)
+    patterns = np.empty(count, dtype=np.int64)
     buf = np.frombuffer(buffer, dtype=np.uint8)
-    _parse(
-        buf, ends, table.keys, table.bound, table.key_bytes, table.type_bytes, flags, floats, ints
-    )
-    patterns = flags[:, 1:] @ table.pattern_bits
-    return Columns(kind, flags, floats, ints, buffer, patterns)
+    accepted = _parse(
+        buf, lengths, table.keys, table.bound, table.key_bytes, table.type_bytes,
+        flags, floats, ints, patterns,
+    )  # fmt: skip
+    return Columns(kind, flags, floats, ints, buffer, patterns, accepted == count)
 
 
 def decode_each(
@@ -446,7 +479,7 @@ def decode_each(
     when accepted, else its block decoded and checked alone (``messages.decode``,
     ``limits.check_message``), else the reason it was refused."""
     columns = decode_columns(payloads, kind)
-    if columns.accepted.all():
+    if columns.all_accepted:
         return columns, list(range(len(payloads)))
     results: list[int | messages.Message | messages.PayloadError] = []
     for row, (payload, accepted) in enumerate(

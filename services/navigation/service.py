@@ -613,7 +613,7 @@ class NavigationService:
         columns, results = bulk_decode.decode_each(entries, "imu", self.service.limits)
         items: dict[str, list[ImuItem]] = {}
         row = 0
-        if columns.accepted.all():
+        if columns.all_accepted:
             for dev, payloads in by_device.items():
                 items[dev] = list(range(row, row + len(payloads)))
                 row += len(payloads)
