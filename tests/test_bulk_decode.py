@@ -233,3 +233,24 @@ def test_blocks_per_key_join_runs_and_keep_refusals_and_order():
     ]  # fmt: skip
     assert [key for key, _ in refused] == [a]
     assert isinstance(refused[0][1], messages.PayloadError)
+
+
+@pytest.mark.parametrize("name", sorted(REFUSED))
+def test_one_payload_alone_reads_as_in_a_batch_and_all_accepted_says_so(name):
+    """A batch of one (the live case) takes the same path as a batch: the same values, field
+    pattern and refusal, its columns C-contiguous, and ``all_accepted`` true only when every
+    payload was read."""
+    good = packed(imu_sample(delta_q=[[1.0, 0.0, 0.0, 0.0]]))
+    batch = bulk_decode.decode_columns([good, REFUSED[name], good], "imu")
+    alone = bulk_decode.decode_columns([good], "imu")
+    assert alone.all_accepted and not batch.all_accepted
+    assert alone.patterns.tolist() == [batch.patterns[0]]
+    assert_same_block(alone.block(0, 1), batch.block(2, 3))
+    for column in ("t_device", "acc", "gyr", "counter", "delta_q"):
+        made = alone.contiguous(column)
+        assert made.flags.c_contiguous
+        np.testing.assert_array_equal(made, batch.column(column)[:1])
+    refused = bulk_decode.decode_columns([REFUSED[name]], "imu")
+    assert not refused.all_accepted and refused.accepted.tolist() == [False]
+    none = bulk_decode.decode_columns([], "imu")
+    assert none.all_accepted and len(none.accepted) == 0
