@@ -176,7 +176,11 @@ def _dumps(value: dict[str, Any]) -> bytes:
 
 
 def stamp(t_s: float) -> tuple[dict[str, int], int]:
-    """A Unix time in seconds as a Foxglove time ``{sec, nsec}`` and as ns since the epoch."""
+    """A Unix time in seconds as a Foxglove time ``{sec, nsec}`` and as ns since the epoch.
+    ValueError for a time that is not finite or before the epoch (Foxglove times and MCAP log
+    times are unsigned)."""
+    if not math.isfinite(t_s) or t_s < 0.0:
+        raise ValueError(f"host time {t_s!r} s is not a finite time since the epoch")
     total = int(round(t_s * 1e9))
     sec, nsec = divmod(total, 1_000_000_000)
     return {"sec": sec, "nsec": nsec}, total
@@ -264,7 +268,10 @@ class FoxgloveConverter:
                 if times is not None:
                     self._last_sensor_t[key] = times[k]
             if points:
-                out.append(self._track(key + TOPIC_SUFFIX, body, points))
+                try:
+                    out.append(self._track(key + TOPIC_SUFFIX, body, points))
+                except _BAD_SAMPLE:
+                    self.skipped += 1
             return out
         if kind == "calibration":
             try:
@@ -324,12 +331,12 @@ class FoxgloveConverter:
     def _track(
         self, topic: str, body: dict[str, Any], points: list[dict[str, float]]
     ) -> FoxgloveMessage:
+        ts, ns = stamp(float(body["t_host"][-1]))
+        device = str(body["device"])
         previous = self._track_end.get(topic)
         self._track_end[topic] = points[-1]
         segment = self._segments.get(topic, 0)
         self._segments[topic] = segment + 1
-        ts, ns = stamp(float(body["t_host"][-1]))
-        device = str(body["device"])
         r, g, b, a = TRACK_RGBA
         line = {
             "type": 0,

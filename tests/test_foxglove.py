@@ -204,6 +204,26 @@ def test_bad_samples_are_left_out_and_counted_never_raised():
     assert converter.convert("x", {"type": "status"}) == []
 
 
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, -1.0, math.nan])
+def test_a_host_time_that_is_no_time_since_the_epoch_leaves_its_sample_out(bad):
+    """Foxglove times and MCAP log times are unsigned: a sample whose host time is infinite,
+    NaN or before the epoch is left out and counted (it raised, or gave a negative log time
+    that the file could not take); its neighbours keep theirs."""
+    converter = FoxgloveConverter()
+    body = msgpack.unpackb(sensor_blocks(0, 3)["imu"])
+    good = list(body["t_host"])
+    body["t_host"][0] = bad
+    out = converter.convert(keys.imu(NS, DEV), body)
+    assert converter.skipped == 1
+    assert [m.log_time_ns for m in out] == [round(t * 1e9) for t in good[1:]]
+    poses = msgpack.unpackb(walk_poses(0, 3, rate_hz=400.0))
+    poses["t_host"][-1] = bad
+    out = converter.convert(keys.pose(NS, DEV), poses)
+    assert converter.skipped == 1 + 2, "the last pose and the track stamped with its time"
+    assert out and all(m.log_time_ns >= 0 for m in out)
+    assert not any(m.topic.endswith("/track") for m in out)
+
+
 # recording ------------------------------------------------------------------------------------
 
 
