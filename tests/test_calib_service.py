@@ -12,6 +12,7 @@ import signal
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -25,7 +26,7 @@ from conftest import (
     wait_until,
 )
 
-from common import bus, keys, messages
+from common import bulk_decode, bus, keys, messages
 from common.calibration import synthetic as syn
 
 pytestmark = pytest.mark.e2e
@@ -512,3 +513,85 @@ def test_one_sample_corrected_payloads_are_the_fit_applied_and_backfilled(
     expected = (raw - hard_iron) @ soft_iron.T
     np.testing.assert_allclose(np.vstack([b.magnetic_field for b in blocks]), expected)
     assert backfilled == received
+
+
+def test_a_flush_mixing_lone_samples_backlogs_and_refusals_loses_nothing(tmp_path, router_endpoint):
+    """One flush holding a lone sample of one device (packed straight from the bulk read), two
+    of another (joined into one block), one the bulk reader leaves to the general path (an
+    unknown key holding a map), one corrupt payload and a lone sample of a device without a
+    fit: every good sample corrected once by its fit, the corrupt one rejected on its key, the
+    unfitted one counted."""
+    from common.calibration import Calibration
+    from common.calibration.field import given_field
+    from services.calibration.service import CalibrationService
+    from services.calibration.store import CalibrationStore
+
+    rng = np.random.default_rng(11)
+    fitted = ("lone", "pair", "wide")
+    fits_by_device = {}
+    store = tmp_path / "calibration.sqlite"
+    with CalibrationStore(store) as fits:
+        for device in fitted:
+            fit = Calibration(
+                rng.normal(0, 0.2, 3), np.eye(3) * 48.0 + rng.normal(0, 1.0, (3, 3)),
+                given_field(50.0), "paper",
+            )  # fmt: skip
+            fits.add(device, fit, "test")
+            fits_by_device[device] = fit
+
+    def raw_payload(device: str, counter: int, field: np.ndarray) -> bytes:
+        return messages.encode(
+            messages.MagBlock(
+                device=device,
+                t_device=np.array([counter * 0.0025]),
+                counter=np.array([counter]),
+                t_host=np.array([1.7e9 + counter]),
+                magnetic_field=field[None, :],
+                unit="normalised",
+            )  # fmt: skip
+        )
+
+    fields = {d: rng.normal(0, 1.0, (2, 3)) for d in (*fitted, "bare")}
+    wide = msgpack.unpackb(raw_payload("wide", 8, fields["wide"][0]))
+    wide_payload = msgpack.packb({**wide, "extra": {"a": 1}})
+    assert not bulk_decode.decode_columns([wide_payload], "mag").all_accepted
+    flush = [
+        ("pair", raw_payload("pair", 4, fields["pair"][0])),
+        ("lone", raw_payload("lone", 4, fields["lone"][0])),
+        ("wide", wide_payload),
+        ("pair", raw_payload("pair", 8, fields["pair"][1])),
+        ("bare", raw_payload("bare", 4, fields["bare"][0])),
+        ("junk", b"\xc1 not msgpack"),
+    ]
+    service = CalibrationService(str(store), bus.BusSettings(connect=(router_endpoint,)))
+    service.service.start()
+    received: dict[str, list[messages.MagBlock]] = {d: [] for d in fitted}
+    try:
+        with zenoh.open(bus.make_config(connect=[router_endpoint])) as session:
+
+            def on_corrected(sample: zenoh.Sample) -> None:
+                block = messages.decode(bus.sample_bytes(sample), "mag")
+                received[block.device].append(block)
+
+            session.declare_subscriber("magstep/dev/*/mag/corrected", on_corrected)
+            time.sleep(0.5)
+            for device, payload in flush:
+                service.on_mag_payload(keys.mag_raw("magstep", device), payload)
+            service.flush_mag()
+            assert wait_until(lambda: sum(map(len, received.values())) == 3, 10), received
+            counters = service.service.counters()
+    finally:
+        service.service.close()
+    assert [len(b) for b in received["pair"]] == [2], "a device's backlog goes as one block"
+    assert [len(b) for b in received["lone"]] == [1] and [len(b) for b in received["wide"]] == [1]
+    wide_raw = np.asarray(messages.decode(wide_payload, "mag").magnetic_field)
+    expected = {"lone": fields["lone"][:1], "pair": fields["pair"], "wide": wide_raw}
+    for device, raw in expected.items():
+        (block,) = received[device]
+        fit = fits_by_device[device]
+        np.testing.assert_allclose(block.magnetic_field, fit.apply(raw))
+        assert block.unit == "uT" and block.calibration_version == 1
+    assert received["pair"][0].counter.tolist() == [4, 8]
+    assert counters["corrected_samples"] == 4
+    assert counters["raw_without_fit"] == 1
+    assert counters["rejected"] == 1

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import bus, keys, messages, placement
+from common import bulk_decode, bus, keys, messages, placement
 from common.bus import BusSettings
 from common.calibration import CalibrationRefused, calibrate
 from common.calibration.calibrate import SESSION_METHODS, Calibration
@@ -368,15 +368,92 @@ class CalibrationService:
         self._arrived_mag.append((key, payload))
 
     def flush_mag(self) -> None:
-        """Take the mag/raw payloads the subscription took off its channel at once: decoded
-        together (common.bulk_decode.decode_blocks, a device's samples joined into one block),
-        each block through ``on_mag``; a payload or block that fails is rejected on its key."""
+        """Take the mag/raw payloads the subscription took off its channel at once. A device's
+        lone sample that only needs correcting goes through ``_correct_rows``; the rest are
+        decoded together (common.bulk_decode.decode_blocks, a device's samples joined into one
+        block), each block through ``on_mag``; a payload or block that fails is rejected on its
+        key."""
         arrived, self._arrived_mag = self._arrived_mag, []
+        if self.in_use is None and arrived:
+            arrived = self._correct_rows(arrived)
         for key, block in self.service.blocks_of(arrived, "mag"):
             try:
                 self.on_mag(key, block)
             except (messages.PayloadError, ValueError) as exc:
                 self.service.reject(key, exc)
+
+    def _lone_sample_device(self, key: str, count: int) -> str | None:
+        """The device of ``key`` when its ``count`` payloads of a flush are one sample that only
+        needs correcting here: the device served by this instance, with no session collecting;
+        else None."""
+        if count != 1:
+            return None
+        parsed = keys.parse_device_key(self.ns, key)
+        if parsed is None or not self.owns(parsed[0]):
+            return None
+        with self.lock:
+            collecting = parsed[0] in self.sessions
+        return None if collecting else parsed[0]
+
+    def _correct_rows(self, arrived: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        """Correct and publish, straight from the rows of one bulk read, the lone samples of
+        devices that only need correcting (``_lone_sample_device``): what ``on_mag`` does with
+        their one-sample blocks, without making them. Returns the payloads left for the block
+        path (other devices', and those the bulk read did not accept)."""
+        per_key: dict[str, list[bytes]] = {}
+        for key, payload in arrived:
+            per_key.setdefault(key, []).append(payload)
+        lone = {
+            key: device
+            for key, payloads in per_key.items()
+            if (device := self._lone_sample_device(key, len(payloads))) is not None
+        }
+        if not lone:
+            return arrived
+        left = [(key, payload) for key, payload in arrived if key not in lone]
+        columns = bulk_decode.decode_columns([per_key[key][0] for key in lone], "mag")
+        accepted = columns.accepted.tolist()
+        t_device, counter, t_host = (
+            columns.column(name).tolist() for name in ("t_device", "counter", "t_host")
+        )
+        readings = columns.column("magnetic_field")
+        for row, (key, device) in enumerate(lone.items()):
+            if not accepted[row]:
+                left.append((key, per_key[key][0]))
+                continue
+            try:
+                self._correct_one(device, columns.value("device", row), readings[row : row + 1],
+                                  t_device[row], counter[row], t_host[row])  # fmt: skip
+            except (messages.PayloadError, ValueError) as exc:
+                self.service.reject(key, exc)
+        return left
+
+    def _correct_one(
+        self,
+        device: str,
+        named: str,
+        reading: np.ndarray,
+        t_device: float,
+        counter: int,
+        t_host: float,
+        kept: bool = False,
+    ) -> None:
+        """``on_mag`` for one sample of ``device`` (its payload's device field ``named``): the
+        raw ``reading`` (1, 3) kept (unless ``kept`` already), corrected by the active fit and
+        published."""
+        state, _ = self.devices.get(device, DeviceState)
+        if not kept:
+            state.keep_raw(reading)
+        fit = self.active_fit(device)
+        if fit is None:
+            self.service.count("raw_without_fit")
+            return
+        corrected = fit.calibration.apply(reading)
+        if state.publisher is None:
+            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
+        self.service.count("corrected_samples")
+        encoder = state.encoder_for(named, fit.calibration.field.unit, fit.version)
+        state.publisher.put(encoder.encode(t_device, counter, t_host, corrected[0]), counter)
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """A mag/raw block: into the session if one is collecting, corrected if a fit is active."""
@@ -394,6 +471,11 @@ class CalibrationService:
             session = self.sessions.get(device)
             if session is not None:
                 session.add_mag(block)
+        if len(block) == 1:
+            self._correct_one(device, block.device, block.magnetic_field,
+                              float(block.t_device[0]), int(block.counter[0]),
+                              float(block.t_host[0]), kept=True)  # fmt: skip
+            return
         fit = self.active_fit(device)
         if fit is None:
             self.service.count("raw_without_fit", len(block))
@@ -402,15 +484,6 @@ class CalibrationService:
         if state.publisher is None:
             state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
         self.service.count("corrected_samples", len(block))
-        if len(block) == 1:
-            unit = fit.calibration.field.unit
-            encoder = state.encoder_for(block.device, unit, fit.version)
-            counter = int(block.counter[0])
-            payload = encoder.encode(
-                float(block.t_device[0]), counter, float(block.t_host[0]), corrected[0]
-            )
-            state.publisher.put(payload, counter)
-            return
         out = messages.MagBlock(
             device=block.device,
             t_device=block.t_device,
