@@ -6,7 +6,8 @@
   the message definition says);
 - a corrected magnetometer sample → ``sensor_msgs/msg/MagneticField`` in tesla.
 
-Quaternions are magstep's [w x y z] turned into ROS's (x, y, z, w).
+Quaternions are magstep's [w x y z] turned into ROS's (x, y, z, w). A time that a stamp cannot
+hold (``stamp``) raises ValueError before anything is written.
 """
 
 from __future__ import annotations
@@ -40,10 +41,25 @@ def ros_name(text: str, prefix: str = "dev_") -> str:
     return token.rstrip("_") or prefix.rstrip("_")
 
 
-def _header(writer: CdrWriter, t_s: float, frame_id: str) -> None:
+STAMP_MAX_S = 2**31 - 1
+"""The last second builtin_interfaces/Time holds (``sec`` is an int32)."""
+
+
+def stamp(t_s: float) -> tuple[int, int]:
+    """builtin_interfaces/Time (sec, nanosec) of a time ``t_s`` (s since the Unix epoch).
+
+    ValueError for a time it cannot hold: NaN, infinite, before the epoch (rclcpp refuses a
+    negative time) or past STAMP_MAX_S (int32 ``sec``)."""
+    if not (0.0 <= t_s < STAMP_MAX_S + 1):
+        raise ValueError(f"time {t_s!r} s is outside builtin_interfaces/Time [0, 2**31) s")
     seconds = math.floor(t_s)
-    writer.int32(int(seconds))
-    writer.uint32(min(int(round((t_s - seconds) * 1e9)), 999_999_999))
+    return int(seconds), min(int(round((t_s - seconds) * 1e9)), 999_999_999)
+
+
+def _header(writer: CdrWriter, t_s: float, frame_id: str) -> None:
+    seconds, nanoseconds = stamp(t_s)
+    writer.int32(seconds)
+    writer.uint32(nanoseconds)
     writer.string(frame_id)
 
 

@@ -10,7 +10,9 @@ For a device ``DEV`` and the prefix ``ros/magstep`` (``--ros-prefix``):
 | ``ros/magstep/dev_DEV/mag`` | sensor_msgs/msg/MagneticField, one per corrected sample |
 
 zenoh-bridge-ros2dds maps a ROS 2 topic ``/a/b`` to the key ``a/b`` with CDR payloads, so a ROS 2
-graph bridged to the same zenoh network sees these as topics. Stamps are the host receive time.
+graph bridged to the same zenoh network sees these as topics. Stamps are the host receive time; a
+sample whose host time a stamp cannot hold (before the epoch, past 2038) is left out and counted
+in ``skipped``, the rest of its block is sent.
 """
 
 from __future__ import annotations
@@ -95,25 +97,40 @@ class Ros2Adapter:
             )
         return publisher
 
+    def _stamped(self, key: str, t_host: np.ndarray) -> list[tuple[int, float]]:
+        """(index, host time) of the samples whose host time a ROS 2 stamp holds; each other
+        one is left out, counted in ``skipped`` and as a ``time_out_of_range`` rejection."""
+        kept = []
+        for k, t in enumerate(t_host.tolist()):
+            try:
+                ros.stamp(t)
+            except ValueError as exc:
+                self.service.count("skipped")
+                self.service.rejections.record(key, "time_out_of_range", str(exc))
+                continue
+            kept.append((k, t))
+        return kept
+
     def on_pose(self, key: str, block: messages.PoseBlock) -> None:
         """One PoseStamped per sample; the track takes the poses."""
         device, state = self._state(key)
         publisher = self._publisher(device, state, "pose")
+        kept = self._stamped(key, block.t_host)
         with self.lock:
-            for k in range(len(block)):
-                t = float(block.t_host[k])
+            for k, t in kept:
                 publisher.put(ros.pose_stamped(t, block.position[k], block.quaternion[k]))
                 state["track"].add(t, block.position[k].copy(), block.quaternion[k].copy())
-        self.service.count("poses", len(block))
+        self.service.count("poses", len(kept))
 
     def on_imu(self, key: str, block: messages.ImuBlock) -> None:
         """One Imu message per sample, in the device's frame ``{device}_imu``."""
         device, state = self._state(key)
         publisher = self._publisher(device, state, "imu")
         frame = f"{ros.ros_name(device)}_imu"
-        for k in range(len(block)):
-            publisher.put(ros.imu(float(block.t_host[k]), block.acc[k], block.gyr[k], frame))
-        self.service.count("imu_samples", len(block))
+        kept = self._stamped(key, block.t_host)
+        for k, t in kept:
+            publisher.put(ros.imu(t, block.acc[k], block.gyr[k], frame))
+        self.service.count("imu_samples", len(kept))
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """One MagneticField message per corrected sample (µT blocks only: tesla on the wire)."""
@@ -123,11 +140,10 @@ class Ros2Adapter:
         device, state = self._state(key)
         publisher = self._publisher(device, state, "mag")
         frame = f"{ros.ros_name(device)}_imu"
-        for k in range(len(block)):
-            publisher.put(
-                ros.magnetic_field(float(block.t_host[k]), block.magnetic_field[k], frame)
-            )
-        self.service.count("mag_samples", len(block))
+        kept = self._stamped(key, block.t_host)
+        for k, t in kept:
+            publisher.put(ros.magnetic_field(t, block.magnetic_field[k], frame))
+        self.service.count("mag_samples", len(kept))
 
     def publish_paths(self) -> None:
         """Each device's track as a Path, when it changed."""

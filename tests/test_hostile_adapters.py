@@ -1,0 +1,113 @@
+"""Hostile values through the adapters: payloads that pass `messages.decode` (or reach an adapter
+without it) with times no stamp can hold, maps of any shape, bytes where text was expected. Each
+adapter leaves the bad sample out and counts it (or shows the value as null / "n/a"), never
+raises out of a handler, and loses nothing else."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import free_port, wait_until
+from rosbags.typesys import Stores, get_typestore
+
+from common import bus, keys, messages
+from common.bus import BusSettings
+from common.ros2 import messages as ros
+from services.ros2.service import Ros2Adapter
+
+TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
+NS, DEV = "magstep", "077005A1"
+T0 = 1.7e9
+
+
+def pose_block(t_host: list[float]) -> messages.PoseBlock:
+    n = len(t_host)
+    return messages.PoseBlock(
+        device=DEV, t_device=np.arange(n) * 0.01, t_host=np.array(t_host),
+        position=np.column_stack([np.arange(n) * 0.1, np.zeros(n), np.zeros(n)]),
+        velocity=np.zeros((n, 3)), quaternion=np.tile([1.0, 0, 0, 0], (n, 1)),
+        heading=np.zeros(n), position_std=np.zeros((n, 3)), velocity_std=np.zeros((n, 3)),
+        attitude_std=np.zeros((n, 3)), heading_std=np.zeros(n),
+        stance=np.zeros(n, dtype=bool), heading_update=np.zeros(n, dtype=bool), mag_aided=True,
+    )  # fmt: skip
+
+
+def in_process(router_endpoint: str) -> BusSettings:
+    return BusSettings(
+        mode="peer", listen=(f"tcp/127.0.0.1:{free_port()}",), connect=(router_endpoint,)
+    )
+
+
+@pytest.mark.parametrize(
+    "t_s", [-1.0, -1e-9, 2.0**31, 1e300, float("inf"), float("-inf"), float("nan")]
+)
+def test_a_time_no_ros_stamp_holds_is_refused_before_anything_is_written(t_s):
+    with pytest.raises(ValueError, match="builtin_interfaces/Time"):
+        ros.stamp(t_s)
+    with pytest.raises(ValueError, match="builtin_interfaces/Time"):
+        ros.pose_stamped(t_s, np.zeros(3), np.array([1.0, 0, 0, 0]))
+
+
+def test_the_last_times_a_ros_stamp_holds_are_written():
+    assert ros.stamp(0.0) == (0, 0)
+    assert ros.stamp(2.0**31 - 0.25) == (2**31 - 1, 750_000_000)
+    last = TYPESTORE.deserialize_cdr(
+        ros.imu(2.0**31 - 0.5, np.zeros(3), np.zeros(3), "x"), ros.TYPES["imu"]
+    )
+    assert (last.header.stamp.sec, last.header.stamp.nanosec) == (2**31 - 1, 500_000_000)
+
+
+@pytest.mark.e2e
+def test_the_ros2_adapter_leaves_out_only_the_samples_whose_time_no_stamp_holds(router_endpoint):
+    adapter = Ros2Adapter(in_process(router_endpoint), instance="hostile")
+    runner = threading.Thread(target=adapter.run, daemon=True)
+    runner.start()
+    got: dict[str, list[bytes]] = {"pose": [], "imu": [], "path": []}
+    lock = threading.Lock()
+
+    def keep(sample: zenoh.Sample) -> None:
+        stream = str(sample.key_expr).rsplit("/", 1)[-1]
+        with lock:
+            got.setdefault(stream, []).append(sample.payload.to_bytes())
+
+    try:
+        assert wait_until(lambda: adapter.service.session is not None, 20)
+        conf = bus.make_config(mode="peer", listen=[], connect=[router_endpoint])
+        with zenoh.open(conf) as session:
+            session.declare_subscriber("ros/magstep/**", keep)
+            pose_pub = bus.declare_publisher(session, keys.device_key(NS, DEV, "pose"))
+            imu_pub = bus.declare_publisher(session, keys.device_key(NS, DEV, "imu"))
+            assert wait_until(
+                lambda: pose_pub.matching_status.matching and imu_pub.matching_status.matching, 30
+            )
+            time.sleep(0.5)
+            times = [T0, 1e12, -5.0, T0 + 0.01, 2.0**31, T0 + 0.02]
+            pose_pub.put(messages.encode(pose_block(times)))
+            n = len(times)
+            imu_pub.put(
+                messages.encode(
+                    messages.ImuBlock(DEV, np.arange(n) * 0.01, np.arange(n), np.array(times),
+                                      np.tile([0.0, 0.0, 9.8], (n, 1)), np.zeros((n, 3)))
+                )
+            )  # fmt: skip
+            assert wait_until(
+                lambda: len(got["pose"]) == 3 and len(got["imu"]) == 3 and got["path"], 20
+            ), adapter.service.counters()
+            time.sleep(0.3)
+    finally:
+        adapter.service.stop()
+        runner.join(10)
+    counters = adapter.service.counters()
+    assert counters.get("skipped") == 6 and not counters.get("rejected"), counters
+    assert counters["poses"] == 3 and counters["imu_samples"] == 3
+    assert adapter.service.rejections.totals().get("time_out_of_range") == 6
+    stamps = [TYPESTORE.deserialize_cdr(p, ros.TYPES["pose"]).header.stamp.sec for p in got["pose"]]
+    assert stamps == [int(T0)] * 3
+    xs = [TYPESTORE.deserialize_cdr(p, ros.TYPES["pose"]).pose.position.x for p in got["pose"]]
+    assert xs == pytest.approx([0.0, 0.3, 0.5])
+    track = TYPESTORE.deserialize_cdr(got["path"][-1], ros.TYPES["path"])
+    assert [p.pose.position.x for p in track.poses] == pytest.approx([0.0, 0.3, 0.5])
