@@ -5,13 +5,15 @@ raises out of a handler, and loses nothing else."""
 
 from __future__ import annotations
 
+import asyncio
+import json
 import threading
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, wait_until
+from conftest import free_port, stop_process, wait_until
 from rosbags.typesys import Stores, get_typestore
 
 from common import bus, keys, messages
@@ -111,3 +113,103 @@ def test_the_ros2_adapter_leaves_out_only_the_samples_whose_time_no_stamp_holds(
     assert xs == pytest.approx([0.0, 0.3, 0.5])
     track = TYPESTORE.deserialize_cdr(got["path"][-1], ros.TYPES["path"])
     assert [p.pose.position.x for p in track.poses] == pytest.approx([0.0, 0.3, 0.5])
+
+
+def strict_loads(text: str):
+    """json.loads as a browser's JSON.parse: NaN and Infinity refused."""
+
+    def refuse(constant: str):
+        raise ValueError(f"{constant} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.mark.e2e
+def test_the_page_shows_hostile_values_as_null_and_keeps_polling_everyone(
+    tmp_path, router_endpoint
+):
+    import aiohttp
+    from test_web import http_server
+
+    process, base = http_server(tmp_path, "--connect", router_endpoint, "--namespace", NS)
+    listed = "LISTED1"
+    overflowing = pose_block([T0])
+    overflowing.velocity[:] = 1.5e308
+    overflowing.position_std[:] = 1.5e308
+    evil = messages.Status(
+        service="calibration", instance="evil", host="h\u00e9te", pid=1, started=T0,
+        uptime_s=1.0, counters={"received": 2**63}, details={
+            "active_versions": 7, "sessions": [listed, 5, {"x": 1}, ""]},
+    )  # fmt: skip
+    good = messages.Status(
+        service="navigation", instance="good", host="h", pid=2, started=T0, uptime_s=2.0,
+        counters={"received": 42, "published": 41},
+    )  # fmt: skip
+    session_answers = {DEV: b'{"active_version": [1], "state": NaN}', listed: b"[1, 2]"}
+
+    def answer(status: messages.Status):
+        def reply(query: zenoh.Query) -> None:
+            with query:
+                query.reply(query.key_expr, messages.encode(status))
+
+        return reply
+
+    def session_reply(device: str):
+        def reply(query: zenoh.Query) -> None:
+            with query:
+                query.reply(query.key_expr, session_answers[device])
+
+        return reply
+
+    conf = bus.make_config(mode="peer", listen=[], connect=[router_endpoint])
+
+    async def page() -> list[dict]:
+        async with aiohttp.ClientSession() as client:
+            async with client.ws_connect(base.replace("http", "ws") + "/ws") as ws:
+                return [strict_loads(await ws.receive_str(timeout=10)) for _ in range(2)]
+
+    def state() -> dict:
+        import urllib.request
+
+        with urllib.request.urlopen(base + "/api/state", timeout=5) as response:
+            return strict_loads(response.read().decode())
+
+    try:
+        with zenoh.open(conf) as session:
+            entities = [
+                session.liveliness().declare_token(keys.alive(NS, s.service, s.instance))
+                for s in (evil, good)
+            ]
+            entities += [
+                session.declare_queryable(keys.status(NS, s.service, s.instance), answer(s))
+                for s in (evil, good)
+            ]
+            entities += [
+                session.declare_queryable(keys.calibration_session(NS, d), session_reply(d))
+                for d in session_answers
+            ]
+            publisher = session.declare_publisher(keys.pose(NS, DEV))
+            assert wait_until(lambda: publisher.matching_status.matching, 20)
+            publisher.put(messages.encode(overflowing))
+
+            def polled() -> dict | None:
+                shown = state()
+                services = {(s["service"], s["instance"]): s for s in shown.get("services", [])}
+                nav = services.get(("navigation", "good"))
+                ready = nav and nav["counters"]["received"] == 42 and DEV in shown["devices"]
+                return shown if ready and listed in shown["devices"] else None
+
+            shown = wait_until(polled, 30)
+            frames = asyncio.run(page())
+    finally:
+        stop_process(process)
+    log_text = (tmp_path / "web.log").read_text()
+    assert shown, log_text
+    pose = shown["devices"][DEV]["pose"]
+    assert pose["speed"] is None and pose["position_std"] is None and pose["x"] == 0.0
+    assert shown["devices"][DEV]["session"] == {"active_version": [1], "state": None}
+    assert shown["devices"][listed]["session"] is None
+    assert set(shown["devices"]) == {DEV, listed}
+    assert frames[0]["type"] == "hello" and frames[1]["devices"][DEV]["pose"]["speed"] is None
+    assert f"rejected device={listed} reason=session answer is not a map" in log_text
+    assert "poll_failed" not in log_text and "Traceback" not in log_text

@@ -180,10 +180,8 @@ class BusSide:
             for entry in entries:
                 self.view.service_status(entry, now)
                 if entry["service"] == "calibration":
-                    details = entry.get("details") or {}
-                    for device in (details.get("active_versions") or {}, details.get("sessions")):
-                        for name in device or ():
-                            self.view.device(str(name))
+                    for name in listed_devices(entry.get("details")):
+                        self.view.device(name)
             self.view.expire(now)
             devices = list(self.view.devices)
         for device in devices:
@@ -191,10 +189,16 @@ class BusSide:
                 answer = session_query(self.bus_settings, device, "status", session=session)
             except (QueryFailed, ValueError):
                 answer = None
+            if answer is not None and not isinstance(answer, dict):
+                self.service.count("rejected")
+                log.warning("rejected device=%s reason=session answer is not a map", device)
+                answer = None
             with self.lock:
                 track = self.view.devices[device]
                 track.session = json_safe(answer)
                 version = answer.get("active_version") if answer else None
+                if not isinstance(version, int) or isinstance(version, bool):
+                    version = None
                 stale = version is not None and version != track.calibration_version_seen
             if stale:
                 self._refresh_calibration(device, version)
@@ -260,7 +264,7 @@ class WebApp:
             frame = self.replay.frame_at(self.replay.end)
         else:
             frame = self._frame({}, None)
-        return web.json_response(frame)
+        return web.json_response(frame, dumps=strict_json)
 
     async def websocket(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=64 * 1024)
@@ -289,7 +293,7 @@ class WebApp:
                 services_seen = frame.get("services_version", services_seen)
                 if frame["changes"] != changes_seen or "services" in frame:
                     changes_seen = frame["changes"]
-                    await ws.send_str(json.dumps(frame, allow_nan=False, default=_json_default))
+                    await ws.send_str(strict_json(frame))
                 await asyncio.sleep(1.0 / PUSH_HZ)
         except (ConnectionResetError, RuntimeError) as exc:
             log.info("page_disconnected reason=%s", exc)
@@ -353,6 +357,19 @@ class WebApp:
         return web.json_response(answer)
 
 
+def listed_devices(details: Any) -> list[str]:
+    """The device names a calibration service's status details list: the keys of its
+    ``active_versions`` map and its ``sessions`` (a map or a list); anything else there (a
+    number, nested values that are not names) lists none."""
+    if not isinstance(details, dict):
+        return []
+    names: list[str] = []
+    for listed in (details.get("active_versions"), details.get("sessions")):
+        if isinstance(listed, (dict, list)):
+            names += [name for name in listed if isinstance(name, str) and name]
+    return names
+
+
 def _refuse(status: int, reason: str) -> web.Response:
     return web.json_response({"error": reason}, status=status)
 
@@ -361,6 +378,11 @@ def _json_default(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def strict_json(value: Any) -> str:
+    """JSON a browser's JSON.parse takes (no NaN or Infinity; arrays as lists)."""
+    return json.dumps(value, allow_nan=False, default=_json_default)
 
 
 async def serve(app: WebApp, host: str, port: int, stopping: threading.Event) -> None:

@@ -18,8 +18,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from common import messages
 from common.foxglove import json_safe
 
@@ -85,10 +83,11 @@ class DeviceTrack:
 def pose_summary(block: messages.PoseBlock, k: int, last_heading_update_t: float) -> dict[str, Any]:
     """Sample ``k`` of a pose block as the page shows it: position (m, ENU), heading (rad),
     horizontal 1-sigma radius (m), speed, stance, whether a magnetometer heading update was
-    accepted within HEADING_RECENT_S of device time, whether mag/corrected is received."""
+    accepted within HEADING_RECENT_S of device time, whether mag/corrected is received. A
+    figure that overflows (finite values near the float limit) is None, as JSON shows it."""
     std = block.position_std[k]
     t_device = float(block.t_device[k])
-    return {
+    summary = {
         "t_host": float(block.t_host[k]),
         "t_device": t_device,
         "x": float(block.position[k, 0]),
@@ -97,11 +96,12 @@ def pose_summary(block: messages.PoseBlock, k: int, last_heading_update_t: float
         "heading": float(block.heading[k]),
         "heading_std": float(block.heading_std[k]),
         "position_std": float(math.hypot(std[0], std[1])),
-        "speed": float(np.linalg.norm(block.velocity[k])),
+        "speed": math.hypot(*block.velocity[k].tolist()),
         "stance": bool(block.stance[k]),
         "heading_updates": 0 <= t_device - last_heading_update_t <= HEADING_RECENT_S,
         "mag_aided": bool(block.mag_aided),
     }
+    return json_safe(summary)
 
 
 def calibration_summary(record: messages.CalibrationRecord) -> dict[str, Any]:
