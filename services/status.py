@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -20,6 +21,7 @@ from typing import Any
 import zenoh
 
 from common import bus, keys, messages
+from common.foxglove import json_safe
 from services.arguments import add_bus_arguments, bus_settings
 
 SERVICE_FIGURES: dict[str, tuple[str, ...]] = {
@@ -250,7 +252,8 @@ def _unreachable(alive: dict[tuple[str, str], dict[str, Any]]) -> list[dict[str,
     for entry in alive.values():
         if entry["service"] != "router":
             continue
-        for gone in entry["details"].get("gone", []) or []:
+        listed = entry["details"].get("gone")
+        for gone in listed if isinstance(listed, list) else ():
             if not isinstance(gone, dict):
                 continue
             who = (str(gone.get("service")), str(gone.get("instance")))
@@ -277,15 +280,22 @@ def figures(entry: dict) -> str:
     devices = details.get("devices")
     if isinstance(devices, dict):
         words.insert(0, f"devices={len(devices)}")
-    sessions = details.get("sessions")
+    sessions = _names(details.get("sessions"))
     if sessions:
-        words.append(f"sessions={','.join(sessions)}")
-    stale = details.get("calibration_stale")
+        words.append(f"sessions={sessions}")
+    stale = _names(details.get("calibration_stale"))
     if stale:
-        words.append(f"CALIBRATION-STALE={','.join(stale)}")
+        words.append(f"CALIBRATION-STALE={stale}")
     if details.get("ready") is False:
         words.append("starting")
     return " ".join(words)
+
+
+def _names(listed: Any) -> str:
+    """Comma-joined names of a details list (or the keys of a map); anything else none."""
+    if not isinstance(listed, (list, dict)):
+        return ""
+    return ",".join(str(name) for name in listed)
 
 
 def _uptime(seconds: float | None) -> str:
@@ -302,8 +312,9 @@ def format_table(entries: list[dict]) -> str:
     rows = [["SERVICE", "INSTANCE", "HOST", "STATE", "UPTIME", "FIGURES"]]
     for e in entries:
         state = e["state"]
-        if state == "unreachable" and e["details"].get("gone_s") is not None:
-            state = f"unreachable {e['details']['gone_s']:.0f}s"
+        gone_s = e["details"].get("gone_s")
+        if state == "unreachable" and isinstance(gone_s, (int, float)) and math.isfinite(gone_s):
+            state = f"unreachable {gone_s:.0f}s"
         shown = figures(e) if e["uptime_s"] is not None else "-"
         rows.append([e["service"], e["instance"], e["host"] or "?", state, _uptime(e["uptime_s"]),
                      shown])  # fmt: skip
@@ -315,9 +326,17 @@ def format_table(entries: list[dict]) -> str:
     if not entries:
         lines.append("(no magstep service is up in this namespace)")
     for e in entries:
-        for alert in (e.get("details") or {}).get("alerts", []):
+        alerts = (e.get("details") or {}).get("alerts")
+        for alert in alerts if isinstance(alerts, list) else ():
             lines.append(f"ALERT {e['service']}/{e['instance']}: {alert}")
     return "\n".join(lines)
+
+
+def _json_text(value: Any) -> Any:
+    """What --json prints for a value JSON has no type for: msgpack bytes as hex."""
+    if isinstance(value, bytes):
+        return value.hex()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def run_status(args: argparse.Namespace) -> int:
@@ -334,7 +353,7 @@ def run_status(args: argparse.Namespace) -> int:
         print(f"magstep status: unreachable: {names}", file=sys.stderr)
     if args.json:
         listed = entries if args.gone else [e for e in entries if e["state"] != "unreachable"]
-        print(json.dumps(listed, indent=None))
+        print(json.dumps(json_safe(listed), allow_nan=False, default=_json_text))
     else:
         print(format_table(entries))
     return 0

@@ -213,3 +213,74 @@ def test_the_page_shows_hostile_values_as_null_and_keeps_polling_everyone(
     assert frames[0]["type"] == "hello" and frames[1]["devices"][DEV]["pose"]["speed"] is None
     assert f"rejected device={listed} reason=session answer is not a map" in log_text
     assert "poll_failed" not in log_text and "Traceback" not in log_text
+
+
+def serve_statuses(session: zenoh.Session, statuses: list[messages.Status]) -> list:
+    """Liveliness tokens and status queryables of made-up services answering ``statuses``."""
+
+    def answer(status: messages.Status):
+        def reply(query: zenoh.Query) -> None:
+            with query:
+                query.reply(query.key_expr, messages.encode(status))
+
+        return reply
+
+    entities = [
+        session.liveliness().declare_token(keys.alive(NS, s.service, s.instance)) for s in statuses
+    ]
+    return entities + [
+        session.declare_queryable(keys.status(NS, s.service, s.instance), answer(s))
+        for s in statuses
+    ]
+
+
+def hostile_status(service: str, instance: str, details: dict) -> messages.Status:
+    return messages.Status(
+        service=service, instance=instance, host="h\u00f4te-" + "x" * 300, pid=2**31,
+        started=T0, uptime_s=1e300, counters={"received": 2**63, "rejected": -2**63},
+        details=details,
+    )  # fmt: skip
+
+
+@pytest.mark.e2e
+def test_magstep_status_prints_hostile_counters_and_details_instead_of_failing(router_endpoint):
+    from conftest import run_magstep
+
+    statuses = [
+        hostile_status("router", "evil", {"gone": 5, "alerts": "not a list"}),
+        hostile_status(
+            "router", "odd",
+            {"gone": [{"service": "ghost", "instance": "g1", "gone_s": "soon"}, "x", 7]},
+        ),
+        hostile_status(
+            "calibration", "cal",
+            {"sessions": 5, "calibration_stale": [1, b"\x00\xff"], "ratio": float("nan"),
+             "blob": b"\x00\xff", "nested": {"deep": {"inf": float("inf")}}},
+        ),
+        messages.Status(service="navigation", instance="good", host="h", pid=1, started=T0,
+                        uptime_s=61.0, counters={"imu_samples": 7, "poses": 5}),
+    ]  # fmt: skip
+    conf = bus.make_config(mode="peer", listen=[], connect=[router_endpoint])
+    args = ("status", "--connect", router_endpoint, "--timeout", "3")
+    with zenoh.open(conf) as session:
+        entities = serve_statuses(session, statuses)
+        time.sleep(0.5)
+        table = run_magstep(*args)
+        listed = run_magstep(*args, "--json", "--gone")
+        for entity in entities:
+            entity.undeclare()
+    assert table.returncode == 0 and listed.returncode == 0, table.stderr + listed.stderr
+    rows = {tuple(line.split()[:2]): line for line in table.stdout.splitlines()[1:]}
+    assert "imu_samples=7 poses=5" in rows[("navigation", "good")]
+    assert "rejected=-9223372036854775808" in rows[("router", "evil")]
+    assert "CALIBRATION-STALE=1,b'\\x00\\xff'" in rows[("calibration", "cal")]
+    assert "sessions=" not in rows[("calibration", "cal")]
+    assert rows[("ghost", "g1")].split()[3] == "unreachable"
+    assert "ALERT" not in table.stdout
+    entries = {(e["service"], e["instance"]): e for e in strict_loads(listed.stdout)}
+    assert set(entries) == {("router", "evil"), ("router", "odd"), ("calibration", "cal"),
+                            ("navigation", "good"), ("ghost", "g1")}  # fmt: skip
+    details = entries[("calibration", "cal")]["details"]
+    assert details["ratio"] is None and details["blob"] == "00ff"
+    assert details["nested"] == {"deep": {"inf": None}}
+    assert entries[("router", "evil")]["counters"]["received"] == 2**63
