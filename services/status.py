@@ -332,11 +332,10 @@ def format_table(entries: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _json_text(value: Any) -> Any:
-    """What --json prints for a value JSON has no type for: msgpack bytes as hex."""
-    if isinstance(value, bytes):
-        return value.hex()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+def json_text(value: Any) -> str:
+    """The JSON text of a value JSON has no type for: msgpack bytes as hex, an extension
+    type (a msgpack Timestamp) as its repr."""
+    return value.hex() if isinstance(value, bytes) else repr(value)
 
 
 def run_status(args: argparse.Namespace) -> int:
@@ -353,7 +352,7 @@ def run_status(args: argparse.Namespace) -> int:
         print(f"magstep status: unreachable: {names}", file=sys.stderr)
     if args.json:
         listed = entries if args.gone else [e for e in entries if e["state"] != "unreachable"]
-        print(json.dumps(json_safe(listed), allow_nan=False, default=_json_text))
+        print(json.dumps(json_safe(listed), allow_nan=False, default=json_text))
     else:
         print(format_table(entries))
     return 0

@@ -284,3 +284,47 @@ def test_magstep_status_prints_hostile_counters_and_details_instead_of_failing(r
     assert details["ratio"] is None and details["blob"] == "00ff"
     assert details["nested"] == {"deep": {"inf": None}}
     assert entries[("router", "evil")]["counters"]["received"] == 2**63
+
+
+def test_export_writes_hostile_maps_as_json_and_huge_counters_as_raw_rows(tmp_path):
+    import csv
+
+    import msgpack
+    from test_replay_export import imu, write_recording
+
+    from services.recorder import export
+
+    details = {"blob": b"\x00\xff", "ratio": float("nan"), "when": msgpack.Timestamp(1, 0),
+               "nested": {b"raw-key": [float("inf"), 2**63]},
+               "name": "f\u00fc\u00df" * 1000}  # fmt: skip
+    status = hostile_status("calibration", "a", details)
+    huge = msgpack.unpackb(messages.encode(imu(0, 2)))
+    huge["counter"] = [2**63, 2**64 - 1]
+    items = [
+        ("magstep/dev/d1/imu", messages.encode(imu(0, 3)), 11),
+        ("magstep/dev/d1/imu", msgpack.packb(huge), 12),
+        ("magstep/dev/d1/imu", messages.encode(imu(3, 2)), 13),
+        ("magstep/status/calibration/a", messages.encode(status), 14),
+    ]
+    out = tmp_path / "csv"
+    result = export.export_csv(write_recording(tmp_path / "rec", items), out, progress=False)
+    assert {p.name: n for p, n in result.files.items()} == {
+        "magstep.dev.d1.imu.csv": 5,
+        "magstep.dev.d1.imu.raw.csv": 1,
+        "magstep.status.calibration.a.csv": 1,
+    }
+    with open(out / "magstep.dev.d1.imu.csv", encoding="utf-8") as f:
+        assert [int(r["counter"]) for r in csv.DictReader(f)] == [0, 1, 2, 3, 4]
+    with open(out / "magstep.dev.d1.imu.raw.csv", encoding="utf-8") as f:
+        (raw,) = list(csv.DictReader(f))
+    assert msgpack.unpackb(bytes.fromhex(raw["payload_hex"]))["counter"][0] == 2**63
+    assert "too large" in raw["reason"]
+    with open(out / "magstep.status.calibration.a.csv", encoding="utf-8") as f:
+        (row,) = list(csv.DictReader(f))
+    shown = strict_loads(row["details"])
+    assert shown["blob"] == "00ff" and shown["ratio"] is None and shown["name"] == details["name"]
+    assert shown["when"].startswith("Timestamp(") and shown["nested"] == {
+        "b'raw-key'": [None, 2**63]
+    }
+    assert strict_loads(row["counters"]) == {"received": 2**63, "rejected": -(2**63)}
+    assert float(row["uptime_s"]) == 1e300

@@ -3,9 +3,9 @@
 Blocks (imu, mag, pose) give one row per sample: per-sample fields become columns (3-vectors as
 ``name_x, name_y, name_z``, other widths as ``name_0 .. name_{k-1}``, matrices as ``name_i_j``),
 message-level fields (device, unit, ...) repeat on every row. Records (calibration, status) give one
-row per message, maps as JSON text. Every row starts with the message's ``log_time_ns`` and
-``publish_time_ns``. A payload that does not decode under ``common.messages`` goes to
-``{key}.raw.csv`` as hex with the reason, so nothing is left out.
+row per message, maps as JSON text (NaN and infinities as null, bytes as hex). Every row starts
+with the message's ``log_time_ns`` and ``publish_time_ns``. A payload that does not decode under
+``common.messages`` goes to ``{key}.raw.csv`` as hex with the reason, so nothing is left out.
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ import numpy as np
 from tqdm import tqdm
 
 from common import messages
+from common.foxglove import json_safe
 from services.recorder import replay, schemas
 from services.recorder.chunks import MESSAGE_RECORD_OVERHEAD
+from services.status import json_text
 
 log = logging.getLogger("magstep.export")
 
@@ -53,7 +55,7 @@ def columns(kind: str) -> list[str]:
 
 def _cell(value: Any) -> Any:
     if isinstance(value, dict):
-        return json.dumps(value, sort_keys=True)
+        return json.dumps(json_safe(value), sort_keys=True, default=json_text)
     if isinstance(value, (bool, np.bool_)):
         return int(value)
     if isinstance(value, np.generic):
@@ -143,7 +145,7 @@ def export_csv(path: Path, out_dir: Path, progress: bool = True) -> ExportResult
             bar.update(len(recorded.data) + MESSAGE_RECORD_OVERHEAD)
             try:
                 message = messages.decode(recorded.data)
-            except messages.PayloadError as exc:
+            except (messages.PayloadError, OverflowError) as exc:
                 sink = sink_for(recorded.topic, schemas.RAW_KIND)
                 sink.writer.writerow(
                     [recorded.log_time_ns, recorded.publish_time_ns, str(exc), recorded.data.hex()]
