@@ -328,3 +328,59 @@ def test_export_writes_hostile_maps_as_json_and_huge_counters_as_raw_rows(tmp_pa
     }
     assert strict_loads(row["counters"]) == {"received": 2**63, "rejected": -(2**63)}
     assert float(row["uptime_s"]) == 1e300
+
+
+@pytest.mark.e2e
+def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_fit_at_a_time(
+    tmp_path, router_endpoint
+):
+    import foxglove
+    from mcap.reader import make_reader
+
+    from common.foxglove import TOPIC_SUFFIX
+    from services.foxglove.service import FoxgloveBridge
+    from services.runtime import Service
+
+    def pose_at(t_host: float, x: float) -> bytes:
+        block = pose_block([t_host])
+        block.position[0, 0] = x
+        return messages.encode(block)
+
+    def corrected(k: int, version: int) -> bytes:
+        return messages.encode(
+            messages.MagBlock(DEV, np.array([k * 0.01]), np.array([k]), np.array([T0 + k * 0.01]),
+                              np.array([[30.0, 0.0, -40.0]]), "uT", version)
+        )  # fmt: skip
+
+    service = Service("foxglove", in_process(router_endpoint), instance="hostile")
+    context = foxglove.Context()
+    path = tmp_path / "live.mcap"
+    conf = bus.make_config(mode="peer", listen=[], connect=[router_endpoint])
+    with zenoh.open(conf) as other, service:
+        held = other.declare_queryable(
+            keys.calibration(NS, DEV), zenoh.handlers.FifoChannel(1024)
+        )  # never answered: each fetch waits for its timeout
+        writer = foxglove.open_mcap(path, context=context)
+        bridge = FoxgloveBridge(service, context)
+        for t_host, x in ((T0, 0.0), (1e11, 1.0), (1e300, 2.0), (T0 + 1.0, 3.0)):
+            bridge.forward(keys.pose(NS, DEV), pose_at(t_host, x))
+        threads_before = threading.active_count()
+        for k in range(100):
+            bridge.forward(keys.device_key(NS, DEV, "mag/corrected"), corrected(k, 1 + k % 2))
+        bridge.forward(keys.device_key(NS, DEV, "mag/corrected"), corrected(100, True))
+        threads = threading.active_count() - threads_before
+        asked = wait_until(lambda: held.handler.try_recv(), 10)
+        writer.close()
+        counters = service.counters()
+        reasons = service.rejections.totals()
+    assert threads <= 1, f"{threads} fetch threads for one device"
+    assert asked is not None and "version=" in str(asked.selector)
+    assert counters["rejected"] == 1 and counters["skipped"] == 4, counters
+    assert reasons["time_out_of_range"] == 5
+    with open(path, "rb") as f:
+        poses = [
+            (m.log_time, json.loads(m.data)["pose"]["position"]["x"])
+            for _, c, m in make_reader(f).iter_messages()
+            if c.topic == keys.pose(NS, DEV) + TOPIC_SUFFIX
+        ]
+    assert poses == [(int(T0 * 1e9), 0.0), (int((T0 + 1.0) * 1e9), 3.0)]

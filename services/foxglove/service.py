@@ -33,6 +33,8 @@ BACKLOG = 1024
 MAX_CHANNELS = 1024
 QUERY_TIMEOUT_S = 10.0
 CONVERTED_KINDS = ("pose", "imu", "mag", "calibration")
+LOG_TIME_MAX_NS = 2**64 - 1
+"""The latest log time a foxglove-sdk channel takes (uint64 ns)."""
 
 
 class FoxgloveBridge:
@@ -44,6 +46,8 @@ class FoxgloveBridge:
         self.converter = FoxgloveConverter()
         self.channels: dict[str, foxglove.Channel] = {}
         self.calibration_versions: dict[str, int] = {}
+        self._fetching: set[str] = set()
+        self._fetch_lock = threading.Lock()
 
     def channel(self, topic: str, schema: FoxgloveSchema) -> foxglove.Channel | None:
         """The channel of a topic, made on first use; None past MAX_CHANNELS."""
@@ -71,31 +75,63 @@ class FoxgloveBridge:
             body = None
         skipped = self.converter.skipped
         known = isinstance(body, dict) and body.get("type") in CONVERTED_KINDS
-        converted = self.converter.convert(key, body) if known else []
-        if not known or self.converter.skipped != skipped:
-            self.service.count("rejected", max(1, self.converter.skipped - skipped))
+        converted, failed = [], 0
+        if known:
+            try:
+                converted = self.converter.convert(key, body)
+            except OverflowError as exc:  # a finite host time too large for a stamp
+                failed = 1
+                self.service.rejections.record(key, "time_out_of_range", str(exc))
+        refused = self.converter.skipped - skipped + failed
+        if not known or refused:
+            self.service.count("rejected", max(1, refused))
             log.warning("rejected key=%s bytes=%d", key, len(payload))
+        forwarded = 0
         for message in converted:
+            if not 0 <= message.log_time_ns <= LOG_TIME_MAX_NS:
+                self.service.count("skipped")
+                self.service.rejections.record(
+                    key, "time_out_of_range", f"log time {message.log_time_ns} ns"
+                )
+                continue
             channel = self.channel(message.topic, message.schema)
             if channel is not None:
                 channel.log(message.data, log_time=message.log_time_ns)
-        self.service.count("forwarded", len(converted))
+            forwarded += 1
+        self.service.count("forwarded", forwarded)
         version = body.get("calibration_version") if isinstance(body, dict) else None
-        if key.endswith("/mag/corrected") and isinstance(version, int):
+        if key.endswith("/mag/corrected") and _is_version(version):
             self._calibration_seen(key, version)
-        elif known and body["type"] == "calibration" and isinstance(body.get("version"), int):
+        elif known and body["type"] == "calibration" and _is_version(body.get("version")):
             parsed = keys.parse_device_key(self.service.namespace, key)
             if parsed is not None:
                 self.calibration_versions[parsed[0]] = body["version"]
 
     def _calibration_seen(self, key: str, version: int) -> None:
+        """Fetch a device's fit ``version`` once it is named; one fetch per device at a time
+        (samples naming ever other versions start no more threads: the fetch in flight asks
+        for the newest version named when it ends)."""
         parsed = keys.parse_device_key(self.service.namespace, key)
         if parsed is None or self.calibration_versions.get(parsed[0]) == version:
             return
-        self.calibration_versions[parsed[0]] = version
-        threading.Thread(
-            target=self._send_calibration, args=(parsed[0], version), daemon=True
-        ).start()
+        device = parsed[0]
+        with self._fetch_lock:
+            self.calibration_versions[device] = version
+            if device in self._fetching:
+                return
+            self._fetching.add(device)
+        threading.Thread(target=self._send_calibrations, args=(device,), daemon=True).start()
+
+    def _send_calibrations(self, device: str) -> None:
+        sent = None
+        while True:
+            with self._fetch_lock:
+                version = self.calibration_versions.get(device)
+                if version is None or version == sent:
+                    self._fetching.discard(device)
+                    return
+            self._send_calibration(device, version)
+            sent = version
 
     def _send_calibration(self, device: str, version: int) -> None:
         session = self.service.session
@@ -104,6 +140,10 @@ class FoxgloveBridge:
         payload = fit_version(session, self.service.namespace, device, version, QUERY_TIMEOUT_S)
         if payload is not None:
             self.forward(keys.calibration(self.service.namespace, device), payload)
+
+
+def _is_version(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def run(bus_settings: BusSettings, instance: str | None, host: str, port: int) -> int:
