@@ -384,3 +384,29 @@ def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_f
             if c.topic == keys.pose(NS, DEV) + TOPIC_SUFFIX
         ]
     assert poses == [(int(T0 * 1e9), 0.0), (int((T0 + 1.0) * 1e9), 3.0)]
+
+
+@pytest.mark.e2e
+def test_session_parameters_that_would_change_the_query_are_refused_naming_them(
+    tmp_path, router_endpoint
+):
+    from test_web import TOKEN, http_server, post
+
+    process, base = http_server(tmp_path, "--connect", router_endpoint, "--token", TOKEN)
+    url = f"{base}/api/calibration/{DEV}/start"
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    bodies = {
+        "method": b'{"method": "ellipsoid;action=cancel"}',
+        "field_ut": b'{"field_ut": NaN}',
+        "lat": b'{"lat": [48.1], "lon": 11.5}',
+        "alt_m": b'{"alt_m": true}',
+        "lon": b'{"lat": 1, "lon": "' + b"9" * 65 + b'"}',
+    }
+    try:
+        refused = {name: post(url, auth, body) for name, body in bodies.items()}
+        plain = post(url, auth, b'{"method": "ellipsoid", "field_ut": 48.5, "lat": ""}')
+    finally:
+        stop_process(process)
+    for name, (status, answer) in refused.items():
+        assert status == 400 and answer["error"].startswith(name), (name, answer)
+    assert plain[0] == 502 and "no calibration service answered" in plain[1]["error"]

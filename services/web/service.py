@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import threading
 import time
 from pathlib import Path
@@ -49,6 +50,8 @@ MAX_CLIENTS = 32
 SESSION_ACTIONS = ("start", "stop", "cancel")
 SESSION_PARAMS = ("method", "field_ut", "lat", "lon", "alt_m")
 QUERY_TIMEOUT_S = 30.0
+MAX_PARAM_CHARS = 64
+SELECTOR_CHARS = frozenset(";=?#&")
 
 
 class PageConfig:
@@ -343,7 +346,7 @@ class WebApp:
             body = await request.json() if request.can_read_body else {}
             if not isinstance(body, dict):
                 raise ValueError("the request body must be a JSON object")
-            params = {k: body[k] for k in SESSION_PARAMS if body.get(k) not in (None, "")}
+            params = session_params(body)
         except (ValueError, keys.KeyNameError) as exc:
             return _refuse(400, str(exc))
         log.info("operator_action operator=%s device=%s action=%s", operator, device, action)
@@ -355,6 +358,30 @@ class WebApp:
         except (QueryFailed, ValueError) as exc:
             return _refuse(502, str(exc))
         return web.json_response(answer)
+
+
+def session_params(body: dict[str, Any]) -> dict[str, Any]:
+    """The SESSION_PARAMS of a request body (null or "" left out); ValueError naming one that is
+    not a finite number or a plain word of at most MAX_PARAM_CHARS (a ``;`` or ``=`` in it would
+    add parameters of its own to the session query)."""
+    params = {}
+    for name in SESSION_PARAMS:
+        value = body.get(name)
+        if value is None or value == "":
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError(f"{name} must be a number or a word, got {type(value).__name__}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value}")
+        if isinstance(value, str) and (
+            len(value) > MAX_PARAM_CHARS or not set(value).isdisjoint(SELECTOR_CHARS)
+        ):
+            raise ValueError(
+                f"{name} must be at most {MAX_PARAM_CHARS} characters without any of "
+                f"{' '.join(sorted(SELECTOR_CHARS))}"
+            )
+        params[name] = value
+    return params
 
 
 def listed_devices(details: Any) -> list[str]:
