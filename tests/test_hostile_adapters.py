@@ -410,3 +410,25 @@ def test_session_parameters_that_would_change_the_query_are_refused_naming_them(
     for name, (status, answer) in refused.items():
         assert status == 400 and answer["error"].startswith(name), (name, answer)
     assert plain[0] == 502 and "no calibration service answered" in plain[1]["error"]
+
+
+def test_export_writes_non_ascii_device_names_as_utf8_whatever_the_locale(tmp_path):
+    import csv
+    import dataclasses
+    import os
+    import subprocess
+
+    from conftest import magstep_command
+    from test_replay_export import imu, write_recording
+
+    name = "f\u00fc\u00df-\u65e5\u672c"
+    block = dataclasses.replace(imu(0, 2), device=name)
+    path = write_recording(tmp_path / "rec", [("magstep/dev/d1/imu", messages.encode(block), 1)])
+    env = {**os.environ, "LC_ALL": "C", "PYTHONUTF8": "0", "PYTHONCOERCECLOCALE": "0"}
+    result = subprocess.run(
+        magstep_command("export", str(path), "--csv", str(tmp_path / "o")),
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with open(tmp_path / "o" / "magstep.dev.d1.imu.csv", encoding="utf-8") as f:
+        assert [r["device"] for r in csv.DictReader(f)] == [name, name]

@@ -132,7 +132,7 @@ def export_csv(path: Path, out_dir: Path, progress: bool = True) -> ExportResult
             name = f"{file_stem(topic)}.csv" if first == kind else f"{file_stem(topic)}.{kind}.csv"
             header = columns(kind)
         target = out_dir / name
-        handle = open(target, "w", newline="")  # noqa: SIM115 - closed below
+        handle = open(target, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed below
         writer = csv.writer(handle)
         writer.writerow(header)
         sink = sinks[(topic, kind)] = _Sink(target, handle, writer)
