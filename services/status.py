@@ -10,6 +10,7 @@ host it reaches lists each service as ``up``, ``not-answering`` (token seen, no 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import math
@@ -37,6 +38,8 @@ DEFAULT_FIGURES = ("received", "published")
 ALWAYS_IF_NONZERO = ("rejected", "lost_samples", "unmatched")
 """Counters shown for any service whenever they are not zero: something went wrong there."""
 GONE_KEPT_S = 24 * 3600.0
+UPTIME_SHOWN_S = 100 * 365.25 * 86400.0
+"""Uptimes from 0 up to this are shown; others (a clock gone wrong, a hostile status) as n/a."""
 HOST_QUERY_TIMEOUT_S = 2.0
 RECONCILE_S = 2.0
 RECONCILE_MISSES = 2
@@ -301,6 +304,8 @@ def _names(listed: Any) -> str:
 def _uptime(seconds: float | None) -> str:
     if seconds is None:
         return "-"
+    if not 0 <= seconds < UPTIME_SHOWN_S:
+        return "n/a"
     minutes, secs = divmod(int(seconds), 60)
     hours, minutes = divmod(minutes, 60)
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
@@ -339,6 +344,8 @@ def json_text(value: Any) -> str:
 
 
 def run_status(args: argparse.Namespace) -> int:
+    if isinstance(sys.stdout, io.TextIOWrapper):
+        sys.stdout.reconfigure(errors="backslashreplace")
     conf = bus_settings(args).config(default_mode="client")
     try:
         with bus.open_session(conf) as session:

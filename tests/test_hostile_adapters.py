@@ -272,6 +272,8 @@ def test_magstep_status_prints_hostile_counters_and_details_instead_of_failing(r
     assert table.returncode == 0 and listed.returncode == 0, table.stderr + listed.stderr
     rows = {tuple(line.split()[:2]): line for line in table.stdout.splitlines()[1:]}
     assert "imu_samples=7 poses=5" in rows[("navigation", "good")]
+    assert rows[("router", "evil")].split()[3:5] == ["up", "n/a"]
+    assert rows[("navigation", "good")].split()[3:5] == ["up", "1m01s"]
     assert "rejected=-9223372036854775808" in rows[("router", "evil")]
     assert "CALIBRATION-STALE=1,b'\\x00\\xff'" in rows[("calibration", "cal")]
     assert "sessions=" not in rows[("calibration", "cal")]
@@ -432,3 +434,26 @@ def test_export_writes_non_ascii_device_names_as_utf8_whatever_the_locale(tmp_pa
     assert result.returncode == 0, result.stderr
     with open(tmp_path / "o" / "magstep.dev.d1.imu.csv", encoding="utf-8") as f:
         assert [r["device"] for r in csv.DictReader(f)] == [name, name]
+
+
+@pytest.mark.e2e
+def test_magstep_status_prints_a_host_name_its_terminal_cannot_show_escaped(router_endpoint):
+    import os
+    import subprocess
+
+    from conftest import magstep_command
+
+    status = hostile_status("navigation", "n1", {})
+    conf = bus.make_config(mode="peer", listen=[], connect=[router_endpoint])
+    env = {**os.environ, "LC_ALL": "C", "PYTHONUTF8": "0", "PYTHONCOERCECLOCALE": "0"}
+    with zenoh.open(conf) as session:
+        entities = serve_statuses(session, [status])
+        time.sleep(0.5)
+        result = subprocess.run(
+            magstep_command("status", "--connect", router_endpoint, "--timeout", "3"),
+            capture_output=True, text=True, timeout=60, env=env,
+        )  # fmt: skip
+        for entity in entities:
+            entity.undeclare()
+    assert result.returncode == 0, result.stderr
+    assert "h\\xf4te-xxx" in result.stdout
