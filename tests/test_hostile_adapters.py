@@ -20,6 +20,7 @@ from common import bus, keys, messages
 from common.bus import BusSettings
 from common.ros2 import messages as ros
 from services.ros2.service import Ros2Adapter
+from services.status import MAX_JSON_DEPTH, TOO_DEEP
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 NS, DEV = "magstep", "077005A1"
@@ -139,13 +140,16 @@ def test_the_page_shows_hostile_values_as_null_and_keeps_polling_everyone(
     evil = messages.Status(
         service="calibration", instance="evil", host="h\u00e9te", pid=1, started=T0,
         uptime_s=1.0, counters={"received": 2**63}, details={
-            "active_versions": 7, "sessions": [listed, 5, {"x": 1}, ""]},
+            "active_versions": 7, "sessions": [listed, 5, {"x": 1}, "", "DEEP1", "DEEP2"]},
     )  # fmt: skip
     good = messages.Status(
         service="navigation", instance="good", host="h", pid=2, started=T0, uptime_s=2.0,
         counters={"received": 42, "published": 41},
     )  # fmt: skip
-    session_answers = {DEV: b'{"active_version": [1], "state": NaN}', listed: b"[1, 2]"}
+    session_answers = {
+        DEV: b'{"active_version": [1], "state": NaN}', listed: b"[1, 2]",
+        "DEEP1": b'{"a":' * 600 + b"1" + b"}" * 600, "DEEP2": b"[" * 5000 + b"]" * 5000,
+    }  # fmt: skip
 
     def answer(status: messages.Status):
         def reply(query: zenoh.Query) -> None:
@@ -197,7 +201,8 @@ def test_the_page_shows_hostile_values_as_null_and_keeps_polling_everyone(
                 services = {(s["service"], s["instance"]): s for s in shown.get("services", [])}
                 nav = services.get(("navigation", "good"))
                 ready = nav and nav["counters"]["received"] == 42 and DEV in shown["devices"]
-                return shown if ready and listed in shown["devices"] else None
+                polled = {listed, "DEEP1", "DEEP2"} <= set(shown["devices"])
+                return shown if ready and polled and shown["devices"]["DEEP1"]["session"] else None
 
             shown = wait_until(polled, 30)
             frames = asyncio.run(page())
@@ -209,7 +214,11 @@ def test_the_page_shows_hostile_values_as_null_and_keeps_polling_everyone(
     assert pose["speed"] is None and pose["position_std"] is None and pose["x"] == 0.0
     assert shown["devices"][DEV]["session"] == {"active_version": [1], "state": None}
     assert shown["devices"][listed]["session"] is None
-    assert set(shown["devices"]) == {DEV, listed}
+    deep = shown["devices"]["DEEP1"]["session"]
+    for _ in range(MAX_JSON_DEPTH):
+        deep = deep["a"]
+    assert deep == TOO_DEEP and shown["devices"]["DEEP2"]["session"] is None
+    assert set(shown["devices"]) == {DEV, listed, "DEEP1", "DEEP2"}
     assert frames[0]["type"] == "hello" and frames[1]["devices"][DEV]["pose"]["speed"] is None
     assert f"rejected device={listed} reason=session answer is not a map" in log_text
     assert "poll_failed" not in log_text and "Traceback" not in log_text
@@ -234,6 +243,14 @@ def serve_statuses(session: zenoh.Session, statuses: list[messages.Status]) -> l
     ]
 
 
+def nested(depth: int) -> dict:
+    """Maps nested ``depth`` deep: {"a": {"a": ... {}}}."""
+    value: dict = {}
+    for _ in range(depth):
+        value = {"a": value}
+    return value
+
+
 def hostile_status(service: str, instance: str, details: dict) -> messages.Status:
     return messages.Status(
         service=service, instance=instance, host="h\u00f4te-" + "x" * 300, pid=2**31,
@@ -255,7 +272,8 @@ def test_magstep_status_prints_hostile_counters_and_details_instead_of_failing(r
         hostile_status(
             "calibration", "cal",
             {"sessions": 5, "calibration_stale": [1, b"\x00\xff"], "ratio": float("nan"),
-             "blob": b"\x00\xff", "nested": {"deep": {"inf": float("inf")}}},
+             "blob": b"\x00\xff", "nested": {"deep": {"inf": float("inf")}},
+             "deep": nested(900)},
         ),
         messages.Status(service="navigation", instance="good", host="h", pid=1, started=T0,
                         uptime_s=61.0, counters={"imu_samples": 7, "poses": 5}),
@@ -285,6 +303,8 @@ def test_magstep_status_prints_hostile_counters_and_details_instead_of_failing(r
     details = entries[("calibration", "cal")]["details"]
     assert details["ratio"] is None and details["blob"] == "00ff"
     assert details["nested"] == {"deep": {"inf": None}}
+    assert json.dumps(details["deep"]).count("{") == MAX_JSON_DEPTH - 3
+    assert TOO_DEEP in json.dumps(details["deep"])
     assert entries[("router", "evil")]["counters"]["received"] == 2**63
 
 
@@ -298,7 +318,7 @@ def test_export_writes_hostile_maps_as_json_and_huge_counters_as_raw_rows(tmp_pa
 
     details = {"blob": b"\x00\xff", "ratio": float("nan"), "when": msgpack.Timestamp(1, 0),
                "nested": {b"raw-key": [float("inf"), 2**63]},
-               "name": "f\u00fc\u00df" * 1000}  # fmt: skip
+               "name": "f\u00fc\u00df" * 1000, "deep": nested(900)}  # fmt: skip
     status = hostile_status("calibration", "a", details)
     huge = msgpack.unpackb(messages.encode(imu(0, 2)))
     huge["counter"] = [2**63, 2**64 - 1]
@@ -329,6 +349,7 @@ def test_export_writes_hostile_maps_as_json_and_huge_counters_as_raw_rows(tmp_pa
         "b'raw-key'": [None, 2**63]
     }
     assert strict_loads(row["counters"]) == {"received": 2**63, "rejected": -(2**63)}
+    assert json.dumps(shown["deep"]).count("{") == MAX_JSON_DEPTH - 1
     assert float(row["uptime_s"]) == 1e300
 
 

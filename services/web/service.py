@@ -32,10 +32,9 @@ from aiohttp import WSMsgType, web
 
 from common import bus, keys, messages
 from common.bus import BusSettings
-from common.foxglove import json_safe
 from services.calibration.client import QueryFailed, fit_version, session_query
 from services.runtime import Service
-from services.status import collect_status
+from services.status import collect_status, json_ready
 from services.web.auth import Credentials
 from services.web.replay import ReplayView
 from services.web.state import LiveView, calibration_summary
@@ -190,7 +189,7 @@ class BusSide:
         for device in devices:
             try:
                 answer = session_query(self.bus_settings, device, "status", session=session)
-            except (QueryFailed, ValueError):
+            except (QueryFailed, ValueError, RecursionError):
                 answer = None
             if answer is not None and not isinstance(answer, dict):
                 self.service.count("rejected")
@@ -198,7 +197,7 @@ class BusSide:
                 answer = None
             with self.lock:
                 track = self.view.devices[device]
-                track.session = json_safe(answer)
+                track.session = json_ready(answer)
                 version = answer.get("active_version") if answer else None
                 if not isinstance(version, int) or isinstance(version, bool):
                     version = None
@@ -227,7 +226,7 @@ class BusSide:
         with self.lock:
             track = self.view.devices.get(device)
             if track is not None:
-                track.session = json_safe(answer)
+                track.session = json_ready(answer)
                 self.view.changes += 1
         self.service.count(f"session_{action}")
         return answer
