@@ -358,7 +358,9 @@ def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_f
     tmp_path, router_endpoint
 ):
     import foxglove
+    import msgpack
     from mcap.reader import make_reader
+    from test_foxglove import calibration_record
 
     from common.foxglove import TOPIC_SUFFIX
     from services.foxglove.service import FoxgloveBridge
@@ -391,6 +393,10 @@ def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_f
         for k in range(100):
             bridge.forward(keys.device_key(NS, DEV, "mag/corrected"), corrected(k, 1 + k % 2))
         bridge.forward(keys.device_key(NS, DEV, "mag/corrected"), corrected(100, True))
+        deep = msgpack.unpackb(calibration_record())
+        deep["quality"] = nested(600)
+        bridge.forward(keys.calibration(NS, DEV), msgpack.packb(deep))
+        bridge.forward(keys.calibration(NS, DEV), calibration_record())
         threads = threading.active_count() - threads_before
         asked = wait_until(lambda: held.handler.try_recv(), 10)
         writer.close()
@@ -398,15 +404,18 @@ def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_f
         reasons = service.rejections.totals()
     assert threads <= 1, f"{threads} fetch threads for one device"
     assert asked is not None and "version=" in str(asked.selector)
-    assert counters["rejected"] == 1 and counters["skipped"] == 4, counters
-    assert reasons["time_out_of_range"] == 5
+    assert counters["rejected"] == 2 and counters["skipped"] == 4, counters
+    assert reasons["time_out_of_range"] == 5 and reasons["nested_too_deep"] == 1
     with open(path, "rb") as f:
-        poses = [
-            (m.log_time, json.loads(m.data)["pose"]["position"]["x"])
-            for _, c, m in make_reader(f).iter_messages()
-            if c.topic == keys.pose(NS, DEV) + TOPIC_SUFFIX
-        ]
+        logged = [(c.topic, m) for _, c, m in make_reader(f).iter_messages()]
+    poses = [
+        (m.log_time, json.loads(m.data)["pose"]["position"]["x"])
+        for topic, m in logged
+        if topic == keys.pose(NS, DEV) + TOPIC_SUFFIX
+    ]
+    calibrations = sum(topic == keys.calibration(NS, DEV) + TOPIC_SUFFIX for topic, _ in logged)
     assert poses == [(int(T0 * 1e9), 0.0), (int((T0 + 1.0) * 1e9), 3.0)]
+    assert calibrations == 1
 
 
 @pytest.mark.e2e

@@ -82,6 +82,9 @@ class FoxgloveBridge:
             except OverflowError as exc:  # a finite host time too large for a stamp
                 failed = 1
                 self.service.rejections.record(key, "time_out_of_range", str(exc))
+            except RecursionError:  # a map nested past what the converter's recursion allows
+                failed = 1
+                self.service.rejections.record(key, "nested_too_deep", "map nested too deep")
         refused = self.converter.skipped - skipped + failed
         if not known or refused:
             self.service.count("rejected", max(1, refused))
@@ -130,7 +133,14 @@ class FoxgloveBridge:
                 if version is None or version == sent:
                     self._fetching.discard(device)
                     return
-            self._send_calibration(device, version)
+            try:
+                self._send_calibration(device, version)
+            except Exception as exc:  # zenoh raises its own error once the session is closed
+                log.warning("calibration_fetch_failed device=%s version=%d error=%s", device,
+                            version, exc)  # fmt: skip
+                with self._fetch_lock:
+                    self._fetching.discard(device)
+                return
             sent = version
 
     def _send_calibration(self, device: str, version: int) -> None:
