@@ -10,8 +10,10 @@ host it reaches lists each service as ``up``, ``not-answering`` (token seen, no 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -35,6 +37,10 @@ DEFAULT_FIGURES = ("received", "published")
 ALWAYS_IF_NONZERO = ("rejected", "lost_samples", "unmatched")
 """Counters shown for any service whenever they are not zero: something went wrong there."""
 GONE_KEPT_S = 24 * 3600.0
+MAX_JSON_DEPTH = 32
+TOO_DEEP = "(nested too deep)"
+UPTIME_SHOWN_S = 100 * 365.25 * 86400.0
+"""Uptimes from 0 up to this are shown; others (a clock gone wrong, a hostile status) as n/a."""
 HOST_QUERY_TIMEOUT_S = 2.0
 RECONCILE_S = 2.0
 RECONCILE_MISSES = 2
@@ -250,7 +256,8 @@ def _unreachable(alive: dict[tuple[str, str], dict[str, Any]]) -> list[dict[str,
     for entry in alive.values():
         if entry["service"] != "router":
             continue
-        for gone in entry["details"].get("gone", []) or []:
+        listed = entry["details"].get("gone")
+        for gone in listed if isinstance(listed, list) else ():
             if not isinstance(gone, dict):
                 continue
             who = (str(gone.get("service")), str(gone.get("instance")))
@@ -277,20 +284,29 @@ def figures(entry: dict) -> str:
     devices = details.get("devices")
     if isinstance(devices, dict):
         words.insert(0, f"devices={len(devices)}")
-    sessions = details.get("sessions")
+    sessions = _names(details.get("sessions"))
     if sessions:
-        words.append(f"sessions={','.join(sessions)}")
-    stale = details.get("calibration_stale")
+        words.append(f"sessions={sessions}")
+    stale = _names(details.get("calibration_stale"))
     if stale:
-        words.append(f"CALIBRATION-STALE={','.join(stale)}")
+        words.append(f"CALIBRATION-STALE={stale}")
     if details.get("ready") is False:
         words.append("starting")
     return " ".join(words)
 
 
+def _names(listed: Any) -> str:
+    """Comma-joined names of a details list (or the keys of a map); anything else none."""
+    if not isinstance(listed, (list, dict)):
+        return ""
+    return ",".join(str(name) for name in listed)
+
+
 def _uptime(seconds: float | None) -> str:
     if seconds is None:
         return "-"
+    if not 0 <= seconds < UPTIME_SHOWN_S:
+        return "n/a"
     minutes, secs = divmod(int(seconds), 60)
     hours, minutes = divmod(minutes, 60)
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
@@ -302,8 +318,9 @@ def format_table(entries: list[dict]) -> str:
     rows = [["SERVICE", "INSTANCE", "HOST", "STATE", "UPTIME", "FIGURES"]]
     for e in entries:
         state = e["state"]
-        if state == "unreachable" and e["details"].get("gone_s") is not None:
-            state = f"unreachable {e['details']['gone_s']:.0f}s"
+        gone_s = e["details"].get("gone_s")
+        if state == "unreachable" and isinstance(gone_s, (int, float)) and math.isfinite(gone_s):
+            state = f"unreachable {gone_s:.0f}s"
         shown = figures(e) if e["uptime_s"] is not None else "-"
         rows.append([e["service"], e["instance"], e["host"] or "?", state, _uptime(e["uptime_s"]),
                      shown])  # fmt: skip
@@ -315,12 +332,33 @@ def format_table(entries: list[dict]) -> str:
     if not entries:
         lines.append("(no magstep service is up in this namespace)")
     for e in entries:
-        for alert in (e.get("details") or {}).get("alerts", []):
+        alerts = (e.get("details") or {}).get("alerts")
+        for alert in alerts if isinstance(alerts, list) else ():
             lines.append(f"ALERT {e['service']}/{e['instance']}: {alert}")
     return "\n".join(lines)
 
 
+def json_ready(value: Any, depth: int = MAX_JSON_DEPTH) -> Any:
+    """A nested value (a status's maps) as strict JSON takes it: non-finite floats as None,
+    bytes as hex, a value JSON has no type for (a msgpack Timestamp) as its repr, map keys as
+    text, and maps or lists nested deeper than ``depth`` as TOO_DEEP (msgpack nests up to a
+    thousand, past what recursion allows)."""
+    if isinstance(value, (dict, list, tuple)):
+        if depth <= 0:
+            return TOO_DEEP
+        if isinstance(value, dict):
+            return {str(k): json_ready(v, depth - 1) for k, v in value.items()}
+        return [json_ready(v, depth - 1) for v in value]
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, (str, int)):
+        return value
+    return value.hex() if isinstance(value, bytes) else repr(value)
+
+
 def run_status(args: argparse.Namespace) -> int:
+    if isinstance(sys.stdout, io.TextIOWrapper):
+        sys.stdout.reconfigure(errors="backslashreplace")
     conf = bus_settings(args).config(default_mode="client")
     try:
         with bus.open_session(conf) as session:
@@ -334,7 +372,7 @@ def run_status(args: argparse.Namespace) -> int:
         print(f"magstep status: unreachable: {names}", file=sys.stderr)
     if args.json:
         listed = entries if args.gone else [e for e in entries if e["state"] != "unreachable"]
-        print(json.dumps(listed, indent=None))
+        print(json.dumps(json_ready(listed), allow_nan=False))
     else:
         print(format_table(entries))
     return 0

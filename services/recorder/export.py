@@ -3,9 +3,9 @@
 Blocks (imu, mag, pose) give one row per sample: per-sample fields become columns (3-vectors as
 ``name_x, name_y, name_z``, other widths as ``name_0 .. name_{k-1}``, matrices as ``name_i_j``),
 message-level fields (device, unit, ...) repeat on every row. Records (calibration, status) give one
-row per message, maps as JSON text. Every row starts with the message's ``log_time_ns`` and
-``publish_time_ns``. A payload that does not decode under ``common.messages`` goes to
-``{key}.raw.csv`` as hex with the reason, so nothing is left out.
+row per message, maps as JSON text (``services.status.json_ready``). Every row starts
+with the message's ``log_time_ns`` and ``publish_time_ns``. A payload that does not decode under
+``common.messages`` goes to ``{key}.raw.csv`` as hex with the reason, so nothing is left out.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from tqdm import tqdm
 from common import messages
 from services.recorder import replay, schemas
 from services.recorder.chunks import MESSAGE_RECORD_OVERHEAD
+from services.status import json_ready
 
 log = logging.getLogger("magstep.export")
 
@@ -53,7 +54,7 @@ def columns(kind: str) -> list[str]:
 
 def _cell(value: Any) -> Any:
     if isinstance(value, dict):
-        return json.dumps(value, sort_keys=True)
+        return json.dumps(json_ready(value), sort_keys=True, allow_nan=False)
     if isinstance(value, (bool, np.bool_)):
         return int(value)
     if isinstance(value, np.generic):
@@ -130,7 +131,7 @@ def export_csv(path: Path, out_dir: Path, progress: bool = True) -> ExportResult
             name = f"{file_stem(topic)}.csv" if first == kind else f"{file_stem(topic)}.{kind}.csv"
             header = columns(kind)
         target = out_dir / name
-        handle = open(target, "w", newline="")  # noqa: SIM115 - closed below
+        handle = open(target, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed below
         writer = csv.writer(handle)
         writer.writerow(header)
         sink = sinks[(topic, kind)] = _Sink(target, handle, writer)
@@ -143,7 +144,7 @@ def export_csv(path: Path, out_dir: Path, progress: bool = True) -> ExportResult
             bar.update(len(recorded.data) + MESSAGE_RECORD_OVERHEAD)
             try:
                 message = messages.decode(recorded.data)
-            except messages.PayloadError as exc:
+            except (messages.PayloadError, OverflowError) as exc:
                 sink = sink_for(recorded.topic, schemas.RAW_KIND)
                 sink.writer.writerow(
                     [recorded.log_time_ns, recorded.publish_time_ns, str(exc), recorded.data.hex()]

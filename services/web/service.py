@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import threading
 import time
 from pathlib import Path
@@ -31,10 +32,9 @@ from aiohttp import WSMsgType, web
 
 from common import bus, keys, messages
 from common.bus import BusSettings
-from common.foxglove import json_safe
 from services.calibration.client import QueryFailed, fit_version, session_query
 from services.runtime import Service
-from services.status import collect_status
+from services.status import collect_status, json_ready
 from services.web.auth import Credentials
 from services.web.replay import ReplayView
 from services.web.state import LiveView, calibration_summary
@@ -49,6 +49,8 @@ MAX_CLIENTS = 32
 SESSION_ACTIONS = ("start", "stop", "cancel")
 SESSION_PARAMS = ("method", "field_ut", "lat", "lon", "alt_m")
 QUERY_TIMEOUT_S = 30.0
+MAX_PARAM_CHARS = 64
+SELECTOR_CHARS = frozenset(";=?#&")
 
 
 class PageConfig:
@@ -180,21 +182,25 @@ class BusSide:
             for entry in entries:
                 self.view.service_status(entry, now)
                 if entry["service"] == "calibration":
-                    details = entry.get("details") or {}
-                    for device in (details.get("active_versions") or {}, details.get("sessions")):
-                        for name in device or ():
-                            self.view.device(str(name))
+                    for name in listed_devices(entry.get("details")):
+                        self.view.device(name)
             self.view.expire(now)
             devices = list(self.view.devices)
         for device in devices:
             try:
                 answer = session_query(self.bus_settings, device, "status", session=session)
-            except (QueryFailed, ValueError):
+            except (QueryFailed, ValueError, RecursionError):
+                answer = None
+            if answer is not None and not isinstance(answer, dict):
+                self.service.count("rejected")
+                log.warning("rejected device=%s reason=session answer is not a map", device)
                 answer = None
             with self.lock:
                 track = self.view.devices[device]
-                track.session = json_safe(answer)
+                track.session = json_ready(answer)
                 version = answer.get("active_version") if answer else None
+                if not isinstance(version, int) or isinstance(version, bool):
+                    version = None
                 stale = version is not None and version != track.calibration_version_seen
             if stale:
                 self._refresh_calibration(device, version)
@@ -220,7 +226,7 @@ class BusSide:
         with self.lock:
             track = self.view.devices.get(device)
             if track is not None:
-                track.session = json_safe(answer)
+                track.session = json_ready(answer)
                 self.view.changes += 1
         self.service.count(f"session_{action}")
         return answer
@@ -260,7 +266,7 @@ class WebApp:
             frame = self.replay.frame_at(self.replay.end)
         else:
             frame = self._frame({}, None)
-        return web.json_response(frame)
+        return web.json_response(frame, dumps=strict_json)
 
     async def websocket(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=20.0, max_msg_size=64 * 1024)
@@ -289,7 +295,7 @@ class WebApp:
                 services_seen = frame.get("services_version", services_seen)
                 if frame["changes"] != changes_seen or "services" in frame:
                     changes_seen = frame["changes"]
-                    await ws.send_str(json.dumps(frame, allow_nan=False, default=_json_default))
+                    await ws.send_str(strict_json(frame))
                 await asyncio.sleep(1.0 / PUSH_HZ)
         except (ConnectionResetError, RuntimeError) as exc:
             log.info("page_disconnected reason=%s", exc)
@@ -339,7 +345,7 @@ class WebApp:
             body = await request.json() if request.can_read_body else {}
             if not isinstance(body, dict):
                 raise ValueError("the request body must be a JSON object")
-            params = {k: body[k] for k in SESSION_PARAMS if body.get(k) not in (None, "")}
+            params = session_params(body)
         except (ValueError, keys.KeyNameError) as exc:
             return _refuse(400, str(exc))
         log.info("operator_action operator=%s device=%s action=%s", operator, device, action)
@@ -353,6 +359,43 @@ class WebApp:
         return web.json_response(answer)
 
 
+def session_params(body: dict[str, Any]) -> dict[str, Any]:
+    """The SESSION_PARAMS of a request body (null or "" left out); ValueError naming one that is
+    not a finite number or a plain word of at most MAX_PARAM_CHARS (a ``;`` or ``=`` in it would
+    add parameters of its own to the session query)."""
+    params = {}
+    for name in SESSION_PARAMS:
+        value = body.get(name)
+        if value is None or value == "":
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError(f"{name} must be a number or a word, got {type(value).__name__}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value}")
+        if isinstance(value, str) and (
+            len(value) > MAX_PARAM_CHARS or not set(value).isdisjoint(SELECTOR_CHARS)
+        ):
+            raise ValueError(
+                f"{name} must be at most {MAX_PARAM_CHARS} characters without any of "
+                f"{' '.join(sorted(SELECTOR_CHARS))}"
+            )
+        params[name] = value
+    return params
+
+
+def listed_devices(details: Any) -> list[str]:
+    """The device names a calibration service's status details list: the keys of its
+    ``active_versions`` map and its ``sessions`` (a map or a list); anything else there (a
+    number, nested values that are not names) lists none."""
+    if not isinstance(details, dict):
+        return []
+    names: list[str] = []
+    for listed in (details.get("active_versions"), details.get("sessions")):
+        if isinstance(listed, (dict, list)):
+            names += [name for name in listed if isinstance(name, str) and name]
+    return names
+
+
 def _refuse(status: int, reason: str) -> web.Response:
     return web.json_response({"error": reason}, status=status)
 
@@ -361,6 +404,11 @@ def _json_default(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def strict_json(value: Any) -> str:
+    """JSON a browser's JSON.parse takes (no NaN or Infinity; arrays as lists)."""
+    return json.dumps(value, allow_nan=False, default=_json_default)
 
 
 async def serve(app: WebApp, host: str, port: int, stopping: threading.Event) -> None:
