@@ -175,12 +175,16 @@ def _dumps(value: dict[str, Any]) -> bytes:
     return _ENCODER.encode(value).encode()
 
 
+LAST_TIME_S = 18_446_744_073.0
+"""The last whole second an unsigned 64-bit count of ns since the epoch holds (2**64 ns)."""
+
+
 def stamp(t_s: float) -> tuple[dict[str, int], int]:
     """A Unix time in seconds as a Foxglove time ``{sec, nsec}`` and as ns since the epoch.
-    ValueError for a time that is not finite or before the epoch (Foxglove times and MCAP log
-    times are unsigned)."""
-    if not math.isfinite(t_s) or t_s < 0.0:
-        raise ValueError(f"host time {t_s!r} s is not a finite time since the epoch")
+    ValueError for a time that is not finite, before the epoch or past what an unsigned 64-bit
+    count of ns holds (Foxglove times and MCAP log times are unsigned)."""
+    if not 0.0 <= t_s < LAST_TIME_S:
+        raise ValueError(f"host time {t_s!r} s is not a time an MCAP log time can hold")
     total = int(round(t_s * 1e9))
     sec, nsec = divmod(total, 1_000_000_000)
     return {"sec": sec, "nsec": nsec}, total

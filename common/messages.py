@@ -172,6 +172,7 @@ FIELDS: dict[str, tuple[Field, ...]] = {
 BLOCK_KINDS = ("imu", "mag", "pose")
 
 _DTYPES = {"float": np.float64, "int": np.int64, "bool": np.bool_}
+_INT64_MAX = int(np.iinfo(np.int64).max)
 _SCALAR_TYPES: dict[str, tuple[type, ...]] = {
     "float": (float, int),
     "int": (int,),
@@ -464,6 +465,15 @@ def _small_column_ok(spec: Field, value: Any, n: int | None) -> bool:
     return not (spec.finite and spec.kind == "float" and not math.isfinite(sum(flat)))
 
 
+def _column(spec: Field, value: Any) -> np.ndarray:
+    """A column already checked for shape and types as an array of its field's dtype;
+    PayloadError for an integer beyond the 64-bit signed range of an integer column."""
+    try:
+        return np.array(value, dtype=_DTYPES[spec.kind])
+    except OverflowError:
+        raise PayloadError(f"field {spec.name!r}: an integer beyond 64 bits signed") from None
+
+
 def _check_array(spec: Field, value: Any, n: int | None) -> np.ndarray:
     shape = ((n,) if spec.per_sample else ()) + _fixed_shape(spec)
     if not isinstance(value, list):
@@ -481,6 +491,8 @@ def _check_array(spec: Field, value: Any, n: int | None) -> np.ndarray:
             raise PayloadError(f"field {spec.name!r}: expected booleans, got {array.dtype}")
         if spec.kind == "int" and array.dtype.kind not in "iu":
             raise PayloadError(f"field {spec.name!r}: expected integers, got {array.dtype}")
+        if spec.kind == "int" and array.dtype.kind == "u" and array.max() > _INT64_MAX:
+            raise PayloadError(f"field {spec.name!r}: an integer beyond 64 bits signed")
         if spec.kind == "float" and array.dtype.kind not in "iuf":
             raise PayloadError(f"field {spec.name!r}: expected numbers, got {array.dtype}")
     array = array.astype(_DTYPES[spec.kind], copy=False)
@@ -564,7 +576,7 @@ def _one_sample_fields(kind: str, obj: dict[str, Any]) -> dict[str, Any] | None:
             return None
         if finite and not math.isfinite(sum(row)):
             return None
-        values[name] = np.array(value, dtype=_DTYPES[spec.kind])
+        values[name] = _column(spec, value)
     return values
 
 
@@ -596,7 +608,7 @@ def decode(payload: bytes, expected: str | None = None) -> Message:
         value = obj[spec.name]
         if spec.per_sample or spec.width is not None:
             if _small_column_ok(spec, value, n if spec.per_sample else None):
-                values[spec.name] = np.array(value, dtype=_DTYPES[spec.kind])
+                values[spec.name] = _column(spec, value)
             else:
                 values[spec.name] = _check_array(spec, value, n)
         else:

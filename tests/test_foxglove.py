@@ -204,11 +204,11 @@ def test_bad_samples_are_left_out_and_counted_never_raised():
     assert converter.convert("x", {"type": "status"}) == []
 
 
-@pytest.mark.parametrize("bad", [math.inf, -math.inf, -1.0, math.nan])
+@pytest.mark.parametrize("bad", [math.inf, -math.inf, -1.0, math.nan, 1e300, 2.0e10])
 def test_a_host_time_that_is_no_time_since_the_epoch_leaves_its_sample_out(bad):
-    """Foxglove times and MCAP log times are unsigned: a sample whose host time is infinite,
-    NaN or before the epoch is left out and counted (it raised, or gave a negative log time
-    that the file could not take); its neighbours keep theirs."""
+    """Foxglove times and MCAP log times are unsigned 64-bit ns: a sample whose host time is
+    infinite, NaN, before the epoch or past 2**64 ns is left out and counted (it raised, or gave
+    a log time the file could not take); its neighbours keep theirs."""
     converter = FoxgloveConverter()
     body = msgpack.unpackb(sensor_blocks(0, 3)["imu"])
     good = list(body["t_host"])

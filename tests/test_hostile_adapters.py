@@ -340,7 +340,7 @@ def test_export_writes_hostile_maps_as_json_and_huge_counters_as_raw_rows(tmp_pa
     with open(out / "magstep.dev.d1.imu.raw.csv", encoding="utf-8") as f:
         (raw,) = list(csv.DictReader(f))
     assert msgpack.unpackb(bytes.fromhex(raw["payload_hex"]))["counter"][0] == 2**63
-    assert "too large" in raw["reason"]
+    assert "beyond 64 bits" in raw["reason"]
     with open(out / "magstep.status.calibration.a.csv", encoding="utf-8") as f:
         (row,) = list(csv.DictReader(f))
     shown = strict_loads(row["details"])
@@ -404,8 +404,9 @@ def test_the_foxglove_bridge_leaves_out_what_no_log_time_holds_and_fetches_one_f
         reasons = service.rejections.totals()
     assert threads <= 1, f"{threads} fetch threads for one device"
     assert asked is not None and "version=" in str(asked.selector)
-    assert counters["rejected"] == 2 and counters["skipped"] == 4, counters
-    assert reasons["time_out_of_range"] == 5 and reasons["nested_too_deep"] == 1
+    # the converter leaves out the two poses whose host time no log time holds (1e11, 1e300 s)
+    assert counters["rejected"] == 3 and "skipped" not in counters, counters
+    assert reasons["nested_too_deep"] == 1
     with open(path, "rb") as f:
         logged = [(c.topic, m) for _, c, m in make_reader(f).iter_messages()]
     poses = [

@@ -141,6 +141,9 @@ def corrupt(field, value, base=None):
         (corrupt("acc", [[math.nan, 0.0, 0.0]] * 3), "non-finite"),
         (corrupt("gyr", [[math.inf, 0.0, 0.0]] * 3), "non-finite"),
         (corrupt("counter", [0.5, 1.5, 2.5]), "expected integers"),
+        (corrupt("counter", [1, 2**63 + 5, 3]), "integer beyond 64 bits"),
+        (corrupt("counter", [1, 2, 2**64 - 1]), "integer beyond 64 bits"),
+        (corrupt("counter", [2**63 + k for k in range(20)], imu_block(20)), "integer beyond 64"),
         (corrupt("n", 0), "sample count"),
         (corrupt("n", "3"), "sample count"),
         (corrupt("device", 5), "expected str"),
@@ -160,6 +163,7 @@ ONE_SAMPLE_BAD = [
     (corrupt("t_device", [math.inf], imu_block(1)), "non-finite"),
     (corrupt("counter", [0.5], imu_block(1)), "expected integers"),
     (corrupt("counter", [[1]], imu_block(1)), r"expected shape \(1,\)"),
+    (corrupt("counter", [2**63], imu_block(1)), "integer beyond 64 bits"),
     (corrupt("device", 5, imu_block(1)), "expected str"),
     (corrupt("n", 2, imu_block(1)), r"expected shape \(2"),
 ]

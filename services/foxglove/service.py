@@ -79,9 +79,6 @@ class FoxgloveBridge:
         if known:
             try:
                 converted = self.converter.convert(key, body)
-            except OverflowError as exc:  # a finite host time too large for a stamp
-                failed = 1
-                self.service.rejections.record(key, "time_out_of_range", str(exc))
             except RecursionError:  # a map nested past what the converter's recursion allows
                 failed = 1
                 self.service.rejections.record(key, "nested_too_deep", "map nested too deep")

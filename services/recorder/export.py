@@ -144,7 +144,7 @@ def export_csv(path: Path, out_dir: Path, progress: bool = True) -> ExportResult
             bar.update(len(recorded.data) + MESSAGE_RECORD_OVERHEAD)
             try:
                 message = messages.decode(recorded.data)
-            except (messages.PayloadError, OverflowError) as exc:
+            except messages.PayloadError as exc:
                 sink = sink_for(recorded.topic, schemas.RAW_KIND)
                 sink.writer.writerow(
                     [recorded.log_time_ns, recorded.publish_time_ns, str(exc), recorded.data.hex()]
