@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -335,32 +335,21 @@ def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints
 _TABLES = {kind: _table(kind) for kind in KINDS}
 
 
+@dataclass(slots=True)
 class Columns:
     """The columns of a batch of payloads of one kind; rows of payloads not ``accepted`` hold
     nothing (give those to ``messages.decode``)."""
 
-    __slots__ = ("kind", "flags", "floats", "ints", "buffer", "patterns", "all_accepted", "_made")
-
-    def __init__(
-        self,
-        kind: str,
-        flags: np.ndarray,
-        floats: np.ndarray,
-        ints: np.ndarray,
-        buffer: bytes,
-        patterns: np.ndarray,
-        all_accepted: bool,
-    ) -> None:
-        self.kind = kind
-        self.flags = flags
-        self.floats = floats
-        self.ints = ints
-        self.buffer = buffer
-        self.patterns = patterns
-        """Per payload, which fields it carries, as the bits of one integer."""
-        self.all_accepted = all_accepted
-        """Whether every payload was read here."""
-        self._made: dict[str, np.ndarray] = {}
+    kind: str
+    flags: np.ndarray
+    floats: np.ndarray
+    ints: np.ndarray
+    buffer: bytes
+    patterns: np.ndarray
+    """Per payload, which fields it carries, as the bits of one integer."""
+    all_accepted: bool
+    """Whether every payload was read here."""
+    _made: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def accepted(self) -> np.ndarray:
@@ -458,8 +447,8 @@ def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
         raise ValueError(f"{kind!r} is not read in bulk; one of {', '.join(KINDS)}")
     table = _TABLES[kind]
     count = len(payloads)
-    buffer = bytes(payloads[0]) if count == 1 else b"".join(payloads)
-    lengths = np.array([len(buffer)] if count == 1 else [len(p) for p in payloads], np.int64)
+    buffer = b"".join(payloads)
+    lengths = np.array([len(p) for p in payloads], dtype=np.int64)
     flags = np.empty((count, 1 + len(table.names)), dtype=np.bool_)
     floats = np.empty((count, table.n_floats))
     ints = np.empty((count, table.n_ints), dtype=np.int64)
