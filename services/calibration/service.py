@@ -421,37 +421,45 @@ class CalibrationService:
             if not accepted[row]:
                 left.append((key, per_key[key][0]))
                 continue
+            reading = readings[row : row + 1]
             try:
-                self._correct_one(device, columns.value("device", row), readings[row : row + 1],
+                state, _ = self.devices.get(device, DeviceState)
+                state.keep_raw(reading)
+                self._correct_one(device, state, columns.value("device", row), reading,
                                   t_device[row], counter[row], t_host[row])  # fmt: skip
             except (messages.PayloadError, ValueError) as exc:
                 self.service.reject(key, exc)
         return left
 
+    def _correction(self, device: str, state: DeviceState, samples: int) -> StoredFit | None:
+        """The active fit that corrects ``samples`` samples of ``device``, counted, with the
+        device's mag/corrected publisher made on first use; None, counted as raw without a fit,
+        when the device has none."""
+        fit = self.active_fit(device)
+        if fit is None:
+            self.service.count("raw_without_fit", samples)
+            return None
+        if state.publisher is None:
+            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
+        self.service.count("corrected_samples", samples)
+        return fit
+
     def _correct_one(
         self,
         device: str,
+        state: DeviceState,
         named: str,
         reading: np.ndarray,
         t_device: float,
         counter: int,
         t_host: float,
-        kept: bool = False,
     ) -> None:
-        """``on_mag`` for one sample of ``device`` (its payload's device field ``named``): the
-        raw ``reading`` (1, 3) kept (unless ``kept`` already), corrected by the active fit and
-        published."""
-        state, _ = self.devices.get(device, DeviceState)
-        if not kept:
-            state.keep_raw(reading)
-        fit = self.active_fit(device)
+        """One raw ``reading`` (1, 3) of ``device`` (its payload's device field ``named``),
+        corrected by the active fit and published as a packed one-sample payload."""
+        fit = self._correction(device, state, 1)
         if fit is None:
-            self.service.count("raw_without_fit")
             return
         corrected = fit.calibration.apply(reading)
-        if state.publisher is None:
-            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
-        self.service.count("corrected_samples")
         encoder = state.encoder_for(named, fit.calibration.field.unit, fit.version)
         state.publisher.put(encoder.encode(t_device, counter, t_host, corrected[0]), counter)
 
@@ -472,18 +480,14 @@ class CalibrationService:
             if session is not None:
                 session.add_mag(block)
         if len(block) == 1:
-            self._correct_one(device, block.device, block.magnetic_field,
+            self._correct_one(device, state, block.device, block.magnetic_field,
                               float(block.t_device[0]), int(block.counter[0]),
-                              float(block.t_host[0]), kept=True)  # fmt: skip
+                              float(block.t_host[0]))  # fmt: skip
             return
-        fit = self.active_fit(device)
+        fit = self._correction(device, state, len(block))
         if fit is None:
-            self.service.count("raw_without_fit", len(block))
             return
         corrected = fit.calibration.apply(block.magnetic_field)
-        if state.publisher is None:
-            state.publisher = self.service.publisher(keys.mag_corrected(self.ns, device))
-        self.service.count("corrected_samples", len(block))
         out = messages.MagBlock(
             device=block.device,
             t_device=block.t_device,
