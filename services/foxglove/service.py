@@ -33,8 +33,6 @@ BACKLOG = 1024
 MAX_CHANNELS = 1024
 QUERY_TIMEOUT_S = 10.0
 CONVERTED_KINDS = ("pose", "imu", "mag", "calibration")
-LOG_TIME_MAX_NS = 2**64 - 1
-"""The latest log time a foxglove-sdk channel takes (uint64 ns)."""
 
 
 class FoxgloveBridge:
@@ -86,19 +84,11 @@ class FoxgloveBridge:
         if not known or refused:
             self.service.count("rejected", max(1, refused))
             log.warning("rejected key=%s bytes=%d", key, len(payload))
-        forwarded = 0
         for message in converted:
-            if not 0 <= message.log_time_ns <= LOG_TIME_MAX_NS:
-                self.service.count("skipped")
-                self.service.rejections.record(
-                    key, "time_out_of_range", f"log time {message.log_time_ns} ns"
-                )
-                continue
             channel = self.channel(message.topic, message.schema)
             if channel is not None:
                 channel.log(message.data, log_time=message.log_time_ns)
-            forwarded += 1
-        self.service.count("forwarded", forwarded)
+        self.service.count("forwarded", len(converted))
         version = body.get("calibration_version") if isinstance(body, dict) else None
         if key.endswith("/mag/corrected") and _is_version(version):
             self._calibration_seen(key, version)
