@@ -22,6 +22,7 @@ from typing import Any
 import zenoh
 
 from common import bus, keys, messages
+from common.strict_json import json_ready
 from services.arguments import add_bus_arguments, bus_settings
 
 SERVICE_FIGURES: dict[str, tuple[str, ...]] = {
@@ -37,8 +38,6 @@ DEFAULT_FIGURES = ("received", "published")
 ALWAYS_IF_NONZERO = ("rejected", "lost_samples", "unmatched")
 """Counters shown for any service whenever they are not zero: something went wrong there."""
 GONE_KEPT_S = 24 * 3600.0
-MAX_JSON_DEPTH = 32
-TOO_DEEP = "(nested too deep)"
 UPTIME_SHOWN_S = 100 * 365.25 * 86400.0
 """Uptimes from 0 up to this are shown; others (a clock gone wrong, a hostile status) as n/a."""
 HOST_QUERY_TIMEOUT_S = 2.0
@@ -336,24 +335,6 @@ def format_table(entries: list[dict]) -> str:
         for alert in alerts if isinstance(alerts, list) else ():
             lines.append(f"ALERT {e['service']}/{e['instance']}: {alert}")
     return "\n".join(lines)
-
-
-def json_ready(value: Any, depth: int = MAX_JSON_DEPTH) -> Any:
-    """A nested value (a status's maps) as strict JSON takes it: non-finite floats as None,
-    bytes as hex, a value JSON has no type for (a msgpack Timestamp) as its repr, map keys as
-    text, and maps or lists nested deeper than ``depth`` as TOO_DEEP (msgpack nests up to a
-    thousand, past what recursion allows)."""
-    if isinstance(value, (dict, list, tuple)):
-        if depth <= 0:
-            return TOO_DEEP
-        if isinstance(value, dict):
-            return {str(k): json_ready(v, depth - 1) for k, v in value.items()}
-        return [json_ready(v, depth - 1) for v in value]
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if value is None or isinstance(value, (str, int)):
-        return value
-    return value.hex() if isinstance(value, bytes) else repr(value)
 
 
 def run_status(args: argparse.Namespace) -> int:

@@ -19,8 +19,8 @@ from rosbags.typesys import Stores, get_typestore
 from common import bus, keys, messages
 from common.bus import BusSettings
 from common.ros2 import messages as ros
+from common.strict_json import MAX_JSON_DEPTH, TOO_DEEP
 from services.ros2.service import Ros2Adapter
-from services.status import MAX_JSON_DEPTH, TOO_DEEP
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 NS, DEV = "magstep", "077005A1"

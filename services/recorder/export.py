@@ -3,7 +3,7 @@
 Blocks (imu, mag, pose) give one row per sample: per-sample fields become columns (3-vectors as
 ``name_x, name_y, name_z``, other widths as ``name_0 .. name_{k-1}``, matrices as ``name_i_j``),
 message-level fields (device, unit, ...) repeat on every row. Records (calibration, status) give one
-row per message, maps as JSON text (``services.status.json_ready``). Every row starts
+row per message, maps as JSON text (``common.strict_json.json_ready``). Every row starts
 with the message's ``log_time_ns`` and ``publish_time_ns``. A payload that does not decode under
 ``common.messages`` goes to ``{key}.raw.csv`` as hex with the reason, so nothing is left out.
 """
@@ -21,9 +21,9 @@ import numpy as np
 from tqdm import tqdm
 
 from common import messages
+from common.strict_json import json_ready
 from services.recorder import replay, schemas
 from services.recorder.chunks import MESSAGE_RECORD_OVERHEAD
-from services.status import json_ready
 
 log = logging.getLogger("magstep.export")
 

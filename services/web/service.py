@@ -32,9 +32,10 @@ from aiohttp import WSMsgType, web
 
 from common import bus, keys, messages
 from common.bus import BusSettings
+from common.strict_json import json_ready
 from services.calibration.client import QueryFailed, fit_version, session_query
 from services.runtime import Service
-from services.status import collect_status, json_ready
+from services.status import collect_status
 from services.web.auth import Credentials
 from services.web.replay import ReplayView
 from services.web.state import LiveView, calibration_summary
