@@ -15,6 +15,7 @@ import os
 import socket
 import ssl
 import threading
+import time
 from collections.abc import Callable, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -321,6 +322,20 @@ def declare_publisher(session: zenoh.Session, key: str, local: bool = True) -> z
     )
 
 
+PRESENCE_STREAMS = ("imu",)
+"""Streams whose source declares a liveliness token on the stream's own key while it publishes
+(``{ns}/dev/{dev}/imu``): how a consumer that subscribes device by device learns which devices
+there are without taking every device's samples off the bus."""
+
+
+def declare_presence(session: zenoh.Session, key: str) -> zenoh.LivelinessToken | None:
+    """The presence token of a device stream ``key`` (one of PRESENCE_STREAMS), None for any
+    other key. The caller keeps it for as long as it publishes: dropped, it is undeclared."""
+    if not any(key.endswith("/" + stream) for stream in PRESENCE_STREAMS):
+        return None
+    return session.liveliness().declare_token(key)
+
+
 def sample_bytes(sample: zenoh.Sample) -> bytes:
     """The payload of a sample as bytes."""
     return sample.payload.to_bytes()
@@ -451,6 +466,137 @@ class PolledSubscriber(_Subscription):
     def close(self, timeout_s: float = 0.0) -> None:
         """Undeclare the subscriber (what waits in its channel is dropped)."""
         self._undeclare()
+
+
+IDLE_POLL_S = 0.0005
+"""How long a SubscriberGroup's thread sleeps after a round that found nothing: the most a
+sample waits beyond its arrival when the group was idle."""
+
+
+class SubscriberGroup:
+    """Subscribers of single keys, declared and undeclared while it runs, whose channels one
+    thread takes in turn: one reader for many device keys, so that a process subscribes only to
+    the devices it serves (each subscription costs a zenoh receive per sample; a wildcard makes
+    it pay for every device's) without a thread per key.
+
+    Each round the thread calls ``prepare()`` (where the owner may add or discard keys), takes
+    what waits in every channel (at most ``max_batch`` per key), hands each sample to its
+    handler through ``on_error`` as ChannelSubscriber does, and then calls ``flush()`` when it
+    took any; after an empty round it sleeps IDLE_POLL_S. A FifoChannel holds a publisher back
+    when it is full (BLOCK); a RingChannel drops its oldest instead.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        flush: Callable[[], None] | None = None,
+        prepare: Callable[[], None] | None = None,
+        name: str = "sub-group",
+        max_batch: int = 256,
+    ) -> None:
+        self._session = session
+        self._flush = flush
+        self._prepare = prepare
+        self._max_batch = max(1, max_batch)
+        self._lock = threading.Lock()
+        self._members: dict[str, tuple[zenoh.Subscriber, Callable, Callable | None]] = {}
+        self._round: tuple[tuple[Any, Callable, Callable | None], ...] = ()
+        self._changed = False
+        self._closed = threading.Event()
+        self._woken = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def add(
+        self,
+        key_expr: str,
+        handler: Callable[[zenoh.Sample], None],
+        channel: Any,
+        on_error: Callable[[zenoh.Sample, BaseException], None] | None = None,
+    ) -> bool:
+        """Subscribe to ``key_expr`` into ``channel``; False when it is already subscribed."""
+        with self._lock:
+            if key_expr in self._members or self._closed.is_set():
+                return False
+            subscriber = self._session.declare_subscriber(key_expr, channel)
+            self._members[key_expr] = (subscriber, handler, on_error)
+            self._changed = True
+        self._woken.set()
+        return True
+
+    def discard(self, key_expr: str) -> bool:
+        """Undeclare the subscription of ``key_expr`` (what waits in its channel is dropped);
+        False when there was none."""
+        with self._lock:
+            member = self._members.pop(key_expr, None)
+            self._changed = member is not None or self._changed
+        if member is None:
+            return False
+        try:
+            member[0].undeclare()
+        except Exception:
+            log.debug("undeclare failed key=%s", key_expr, exc_info=True)
+        return True
+
+    @property
+    def keys(self) -> set[str]:
+        """The key expressions subscribed now."""
+        with self._lock:
+            return set(self._members)
+
+    def wake(self) -> None:
+        """Make an idle thread run a round (and ``prepare``) now."""
+        self._woken.set()
+
+    def _members_now(self) -> tuple[tuple[Any, Callable, Callable | None], ...]:
+        with self._lock:
+            if self._changed:
+                self._round = tuple(
+                    (subscriber.handler, handler, on_error)
+                    for subscriber, handler, on_error in self._members.values()
+                )
+                self._changed = False
+            return self._round
+
+    def _run(self) -> None:
+        most = self._max_batch
+        while not self._closed.is_set():
+            if self._prepare is not None:
+                try:
+                    self._prepare()
+                except Exception:
+                    log.exception("prepare_error group=%s", self._thread.name)
+            members = self._members_now()
+            taken = 0
+            for channel, handler, on_error in members:
+                for _ in range(most):
+                    try:
+                        sample = channel.try_recv()
+                    except Exception:  # closed: the subscriber was undeclared
+                        break
+                    if sample is None:
+                        break
+                    _handle(handler, on_error, sample)
+                    taken += 1
+            if taken:
+                if self._flush is not None:
+                    try:
+                        self._flush()
+                    except Exception:
+                        log.exception("flush_error group=%s", self._thread.name)
+            elif members:
+                time.sleep(IDLE_POLL_S)
+            else:
+                self._woken.wait(0.1)
+                self._woken.clear()
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Undeclare every subscription and stop the thread (after its current round)."""
+        self._closed.set()
+        self._woken.set()
+        self._thread.join(timeout_s)
+        for key in list(self.keys):
+            self.discard(key)
 
 
 def reply_json(query: zenoh.Query, value: Any, key: str | None = None) -> None:

@@ -124,6 +124,23 @@ FIELDS: dict[str, tuple[Field, ...]] = {
         Field("heading_from_mag", "bool", per_sample=False),
         Field("path_m", "float", "m", per_sample=False),
         Field("instance", "str", per_sample=False, doc="the navigation instance that ran it"),
+        Field(
+            "last_pose_t",
+            "float",
+            "s",
+            per_sample=False,
+            required=False,
+            doc="device time of the newest pose this instance published of the device; the next "
+            "owner publishes none up to it",
+        ),
+        Field(
+            "given_to",
+            "str",
+            per_sample=False,
+            required=False,
+            doc="in the final state of an instance that gave the device away, the instance it "
+            "gave it to",
+        ),
     ),
     "calibration": (
         Field("device", "str", per_sample=False),
@@ -272,6 +289,8 @@ class NavState(Message):
     heading_from_mag: bool
     path_m: float
     instance: str
+    last_pose_t: float | None = None
+    given_to: str | None = None
 
 
 @dataclass

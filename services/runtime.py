@@ -147,7 +147,9 @@ class Service:
         self._lock = threading.Lock()
         self._details: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], None]] = []
-        self._subscribers: list[bus.ChannelSubscriber | bus.PolledSubscriber] = []
+        self._subscribers: list[
+            bus.ChannelSubscriber | bus.PolledSubscriber | bus.SubscriberGroup
+        ] = []
         self._signalled = False
         self._declared: list[Any] = []
         self.stopping = threading.Event()
@@ -233,8 +235,10 @@ class Service:
         gc.freeze()
         self.log.info("heap_settled frozen_objects=%d", gc.get_freeze_count())
 
-    def start(self) -> Service:
-        """Open the session, declare liveliness and status, install logging and signals."""
+    def start(self, announce: bool = True) -> Service:
+        """Open the session, declare status (and liveliness, unless ``announce`` is False: then
+        ``announce()`` declares it once the service has subscribed to what it must see before
+        others see it), install logging and signals."""
         root = logging.getLogger()
         self._formatters = {handler: handler.formatter for handler in root.handlers}
         for handler in root.handlers:
@@ -250,16 +254,21 @@ class Service:
                 keys.status(self.namespace, self.name, self.instance), self._answer_status
             )
         )
-        self._declared.append(
-            self.session.liveliness().declare_token(
-                keys.alive(self.namespace, self.name, self.instance)
-            )
-        )
+        if announce:
+            self.announce()
         self._ticker = threading.Thread(target=self._tick, name="periodic", daemon=True)
         self._ticker.start()
         self.settle_heap()
         self.log.info("started host=%s pid=%d namespace=%s", self.host, os.getpid(), self.namespace)
         return self
+
+    def announce(self) -> None:
+        """Declare this instance's liveliness token ``{ns}/alive/{service}/{instance}``."""
+        self._declared.append(
+            self._require_session()
+            .liveliness()
+            .declare_token(keys.alive(self.namespace, self.name, self.instance))
+        )
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
         """The first SIGINT/SIGTERM stops the service; later ones return at once: a handler that
@@ -394,6 +403,38 @@ class Service:
         self._subscribers.append(sub)
         return sub
 
+    def subscriber_group(
+        self,
+        flush: Callable[[], None] | None = None,
+        prepare: Callable[[], None] | None = None,
+        name: str = "sub-group",
+    ) -> bus.SubscriberGroup:
+        """A bus.SubscriberGroup on this session, closed with the service; its keys are added
+        with ``follow``."""
+        group = bus.SubscriberGroup(self._require_session(), flush, prepare, name)
+        self._subscribers.append(group)
+        return group
+
+    def follow(
+        self,
+        group: bus.SubscriberGroup,
+        key_expr: str,
+        handler: Callable[[str, Any], None],
+        kind: str | None = None,
+        capacity: int = 4096,
+        newest: bool = False,
+    ) -> bool:
+        """Subscribe to ``key_expr`` in ``group``, with the checks and counts of ``subscribe``;
+        ``newest`` keeps only the newest ``capacity`` samples (a RingChannel, never holding a
+        publisher back) rather than a FifoChannel. False when it is already followed."""
+        if key_expr in group.keys:
+            return False
+        on_sample, on_error = self._sample_handlers(handler, kind, None)
+        channel = (
+            zenoh.handlers.RingChannel(capacity) if newest else zenoh.handlers.FifoChannel(capacity)
+        )
+        return group.add(key_expr, on_sample, channel, on_error)
+
     def _sample_handlers(
         self,
         handler: Callable[[str, Any], None],
@@ -445,7 +486,9 @@ class Service:
         else:
             self.log.error("handler_failed key=%s error=%r", key, exc, exc_info=exc)
 
-    def unsubscribe(self, subscriber: bus.ChannelSubscriber | bus.PolledSubscriber) -> None:
+    def unsubscribe(
+        self, subscriber: bus.ChannelSubscriber | bus.PolledSubscriber | bus.SubscriberGroup
+    ) -> None:
         """Close a subscription made by ``subscribe`` (what its thread holds is handled first)."""
         if subscriber in self._subscribers:
             self._subscribers.remove(subscriber)
@@ -454,12 +497,16 @@ class Service:
     def publisher(self, key: str, ring_samples: int = backfill.DEFAULT_RING_SAMPLES) -> Publisher:
         """A counting publisher of messages on ``key``: congestion control by key and reach (BLOCK
         only when every subscriber is local); a counted stream also keeps its last
-        ``ring_samples`` samples behind the backfill queryable ``{key}/backfill``."""
+        ``ring_samples`` samples behind the backfill queryable ``{key}/backfill``, and an imu
+        stream declares its presence token (bus.declare_presence) for as long as it lasts."""
         session = self._require_session()
         zenoh_publisher = bus.declare_publisher(session, key, self.local)
         ring = backfill.CounterRing(ring_samples) if backfill.is_recoverable(key) else None
         pub = Publisher(self, zenoh_publisher, key, ring)
         pub.entities = [zenoh_publisher, zenoh_publisher.declare_matching_listener(pub.on_matching)]
+        presence = bus.declare_presence(session, key)
+        if presence is not None:
+            pub.entities.append(presence)
         self._declared.extend(pub.entities)
         if ring is not None:
             pub.entities.append(self.queryable(backfill.backfill_key(key), pub.answer_backfill))

@@ -205,6 +205,10 @@ ACL_MATRIX = (
     ("recorder", "alive", "magstep/alive/recorder/p", True),
     ("reader", "alive", "magstep/alive/navigation/forged-by-reader", False),
     ("operator", "alive", "magstep/alive/operator/p", False),
+    ("acquisition-d1", "alive", "magstep/dev/d1/imu", True),
+    ("acquisition-d1", "alive", "magstep/dev/d2/imu", False),
+    ("navigation", "alive", "magstep/dev/d1/imu", False),
+    ("reader", "alive", "magstep/dev/d1/imu", False),
     ("operator", "ask", "magstep/dev/d1/calibration/session", True),
     ("reader", "ask", "magstep/dev/d1/calibration/session", False),
     ("navigation", "ask", "magstep/dev/d1/calibration/session", False),
@@ -287,7 +291,7 @@ def acl_matrix(config_dir: pathlib.Path, settle_s: float = 1.5) -> list[dict]:
         }
         alive = {
             str(r.ok.key_expr)
-            for r in watch.liveliness().get("magstep/alive/**", timeout=settle_s * 2)
+            for r in watch.liveliness().get("magstep/**", timeout=settle_s * 2)
             if r.ok is not None
         }
         time.sleep(settle_s)

@@ -103,6 +103,8 @@ def test_service_navigates_published_walk(tmp_path):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             session.declare_subscriber("magstep/dev/*/pose", received.on_sample)
             pub = bus.declare_publisher(session, "magstep/dev/foot1/imu")
+            presence = bus.declare_presence(session, "magstep/dev/foot1/imu")
+            assert presence is not None
             assert wait_until(lambda: pub.matching_status.matching, 90), (
                 tmp_path / "nav.log"
             ).read_text()
@@ -145,6 +147,46 @@ def test_service_navigates_published_walk(tmp_path):
     assert "rejected" in log
 
 
+def navigation_counters(session: zenoh.Session) -> dict[str, int] | None:
+    for reply in session.get("magstep/status/navigation/*", timeout=5.0):
+        if reply.ok is not None:
+            return messages.decode(reply.ok.payload.to_bytes(), "status").counters
+    return None
+
+
+def test_devices_are_followed_by_their_presence_and_navigated_from_their_first_sample(tmp_path):
+    """Navigation subscribes to a device once its presence token shows, so the first samples
+    of a device that starts at once are put before that subscription reaches the source; they
+    come from the source's backfill, and every sample sent is navigated. A device whose source
+    declares no presence is not followed at all."""
+    from services.acquisition.emulator.fleet import FleetWalk, publish_fleet
+
+    fleet = FleetWalk(2, 3.0, 400.0)
+    with navigation_service(tmp_path) as (endpoint, nav):
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+            assert wait_until(lambda: navigation_counters(session) is not None, 90)
+            unseen = bus.declare_publisher(session, "magstep/dev/unseen/imu")
+            sent = publish_fleet(session, fleet, "magstep", corrected_mag=True)
+            t, acc, gyr = walk_like(1, 400.0)
+            for i in range(100):
+                unseen.put(messages.encode(imu_block(t[i : i + 1], acc[i : i + 1],
+                                                     gyr[i : i + 1], i, "unseen")))  # fmt: skip
+            expected = int(np.sum(np.isfinite(sent)))
+
+            def settled():
+                counters = navigation_counters(session) or {}
+                return counters if counters.get("imu_samples") == expected else None
+
+            counters = wait_until(settled, 30)
+            assert counters, (navigation_counters(session), expected)
+        assert nav.poll() is None, "navigation died"
+    assert counters["backfilled_samples"] >= 1  # at least the first of each device
+    assert counters["devices"] == 2
+    log = (tmp_path / "nav.log").read_text()
+    assert "unseen" not in log
+    assert "following devices=2 present=2" in log
+
+
 def test_service_uses_corrected_magnetometer_when_present(tmp_path):
     from common.sim.scenarios import walk_rectangle
     from common.sim.sensors import ImuModel, MagnetometerModel, simulate
@@ -156,6 +198,8 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             session.declare_subscriber("magstep/dev/foot2/pose", received.on_sample)
             imu_pub = bus.declare_publisher(session, "magstep/dev/foot2/imu")
+            presence = bus.declare_presence(session, "magstep/dev/foot2/imu")
+            assert presence is not None
             mag_pub = bus.declare_publisher(session, "magstep/dev/foot2/mag/corrected")
             assert wait_until(lambda: imu_pub.matching_status.matching, 90)
             assert wait_until(lambda: mag_pub.matching_status.matching, 90)

@@ -3,11 +3,17 @@
 Several instances share the devices. Each declares its liveliness token
 ``{ns}/alive/navigation/{instance}`` and watches the others'; every instance computes the same
 owner for each device from the live set (rendezvous hashing, common.placement) and navigates only
-the devices it owns. It keeps the raw imu payloads of the others' devices for HANDOVER_BUFFER_S
-(undecoded) and their latest filter state (``{ns}/dev/{dev}/nav/state``, sent by the owner every
-STATE_PERIOD_S of device time and when it gives a device away). When an instance goes away, the
-next owner restores the filter from that state and runs the samples kept since it, so the track
-carries on where it was; when one joins, the owner hands over with a final state.
+the devices it owns. It learns of the devices from their imu presence tokens (bus.declare_presence)
+and subscribes to the ``imu`` and ``mag/corrected`` of the devices it owns, one key each, all read
+by one thread (bus.SubscriberGroup): it takes no other device's samples off the bus. It keeps the
+latest filter state of every device (``{ns}/dev/{dev}/nav/state``, sent by the owner every
+STATE_PERIOD_S of device time and when it gives a device away). When a device comes to it (its
+owner went away, or it joined), it restores the filter from that state (waiting up to
+TAKEOVER_WAIT_S for the final state of an owner that is still alive), fetches the samples after
+it from the source's backfill queryable (``{key}/backfill``; common.backfill) and runs them with
+those that came live meanwhile, so the track carries on where it was. A device never navigated
+before starts from the origin, with the last NEW_DEVICE_BACKFILL_S of its samples fetched the same
+way, so that none is lost while its subscription reaches the source.
 
 Poses are causal: at most MAX_POSE_RATE_HZ (and at each completed stance onset and heading
 update), the pose of the newest sample goes out at once, the filter's state carried through the
@@ -29,15 +35,16 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import zenoh
 
-from common import bulk_decode, keys, messages, placement
-from common.bus import BusSettings, PolledSubscriber
+from common import backfill, bulk_decode, bus, keys, messages, placement
+from common.bus import BusSettings, SubscriberGroup
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
 from common.ins.pose_row import PoseEncoder
 from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
 from services.devices import DeviceTable
-from services.membership import LiveInstances
+from services.membership import LiveInstances, PresentDevices
 from services.navigation.kernel_cache import warm_up
 from services.runtime import Publisher, Service
 
@@ -50,6 +57,11 @@ READY_BUFFER_SAMPLES = 120_000
 STATE_PERIOD_S = 0.5
 HANDOVER_BUFFER_S = 4.0
 TAKEOVER_WAIT_S = 0.5
+BACKFILL_TIMEOUT_S = 1.0
+NEW_DEVICE_BACKFILL_S = 1.0
+BACKFILL_MARGIN_COUNTS = 8
+IMU_CHANNEL_SAMPLES = 1024
+MAG_RING_SAMPLES = 256
 SERVICE = "navigation"
 OWNER_CACHE_PER_DEVICE = 4
 """Owners are remembered for at most this many names per device the service may hold, so a
@@ -70,6 +82,7 @@ class DeviceNavigation:
         self.mags: deque[tuple[int, np.ndarray]] = deque(maxlen=MAG_MEMORY)
         self.last_mag_host = -np.inf
         self.last_published_t = -np.inf
+        self.posed_until = -np.inf
         self.last_state_t = -np.inf
         self.last_t = -np.inf
         self.restarts = 0
@@ -155,6 +168,8 @@ class DeviceNavigation:
                     self.last_published_t = self.last_state_t = -np.inf
                     start = cut
             self.last_t = float(t[-1])
+            if self.last_t <= self.posed_until:
+                return None
             due = self.last_t - self.last_published_t >= self.min_interval_s - 1e-9
             if not (due or self._onset or self._heading_update):
                 return None
@@ -198,22 +213,33 @@ class DeviceNavigation:
         """Whether STATE_PERIOD_S of device time passed since the last state was taken."""
         return self.navigator.last_time - self.last_state_t >= STATE_PERIOD_S
 
-    def state_message(self, instance: str) -> messages.NavState | None:
-        """The filter state at its last completed sample, None before it is aligned."""
+    def state_message(self, instance: str, given_to: str | None = None) -> messages.NavState | None:
+        """The filter state at its last completed sample (the final one, when ``given_to`` names
+        the instance the device goes to), None before it is aligned."""
         with self.lock:
             snapshot = self.navigator.snapshot()
             if snapshot is None:
                 return None
             self.last_state_t = self.navigator.last_time
-        return messages.NavState(device=self.device, instance=instance, **snapshot)
+            posed = self.last_published_t
+        return messages.NavState(
+            device=self.device,
+            instance=instance,
+            last_pose_t=posed if math.isfinite(posed) else None,
+            given_to=given_to,
+            **snapshot,
+        )
 
     def restore(self, state: messages.NavState) -> None:
-        """Carry on from another instance's state (the samples after it come next)."""
+        """Carry on from another instance's state (the samples after it come next); no pose is
+        published up to the newest one that instance published (``last_pose_t``)."""
         with self.lock:
             fields = {name: getattr(state, name) for name in _SNAPSHOT_FIELDS}
             self.navigator.restore(fields)
             self.last_t = state.t_device
             self.last_state_t = state.t_device
+            if state.last_pose_t is not None:
+                self.posed_until = self.last_published_t = state.last_pose_t
 
     def pose_payload(self, row: np.ndarray) -> bytes:
         """The pose payload of one kernel output row (1, N_OUT), stamped now."""
@@ -233,7 +259,9 @@ class DeviceNavigation:
 
 
 _SNAPSHOT_FIELDS = tuple(
-    spec.name for spec in messages.FIELDS["nav_state"] if spec.name not in ("device", "instance")
+    spec.name
+    for spec in messages.FIELDS["nav_state"]
+    if spec.name not in ("device", "instance", "last_pose_t", "given_to")
 )
 
 
@@ -315,23 +343,67 @@ def _row_runs(
     return runs
 
 
+def _imu_blocks(
+    payloads: list[bytes], limits: Limits
+) -> tuple[list[messages.ImuBlock], list[Exception]]:
+    """The imu blocks of ``payloads`` that decode and keep the limits, and why the others
+    did not."""
+    blocks, refused = [], []
+    for payload in payloads:
+        try:
+            block = messages.decode(payload, "imu")
+            check_message(block, limits)
+        except (messages.PayloadError, ValueError) as exc:
+            refused.append(exc)
+            continue
+        if len(block):
+            blocks.append(block)
+    return blocks, refused
+
+
+def _in_time_order(blocks: list[messages.ImuBlock]) -> list[messages.ImuBlock]:
+    return sorted(blocks, key=lambda block: float(block.t_device[0]))
+
+
+def _between(
+    block: messages.ImuBlock, after: float, before: float = math.inf
+) -> messages.ImuBlock | None:
+    """The samples of ``block`` with device times after ``after`` and before ``before`` (s),
+    None when there is none."""
+    inside = (block.t_device > after) & (block.t_device < before)
+    if inside.all():
+        return block
+    return messages.take(block, inside) if inside.any() else None
+
+
 class Standby:
-    """A device another instance navigates: its raw imu payloads of the last HANDOVER_BUFFER_S
-    (host clock), undecoded, and when this instance was given it."""
+    """A device this instance is taking up: its imu blocks that came live since (the last
+    HANDOVER_BUFFER_S of them, host clock), when it was given this instance and by whom, and the
+    payloads fetched from the source's backfill (None until the fetch is done)."""
 
     def __init__(self) -> None:
-        self.payloads: deque[tuple[float, bytes]] = deque()
+        self.blocks: deque[tuple[float, messages.ImuBlock]] = deque()
         self.gained_at: float | None = None
         self.previous_owner: str | None = None
+        self.asked_at: float | None = None
+        self.backfill: list[bytes] | None = None
 
-    def keep(self, payloads: list[bytes], now: float) -> None:
-        """Keep ``payloads``, which came at ``now`` (host clock, s), and forget the kept ones
+    def keep(self, blocks: list[messages.ImuBlock], now: float) -> None:
+        """Keep ``blocks``, which came at ``now`` (host clock, s), and forget the kept ones
         older than HANDOVER_BUFFER_S."""
-        kept = self.payloads
-        kept.extend((now, payload) for payload in payloads)
+        kept = self.blocks
+        kept.extend((now, block) for block in blocks)
         cutoff = now - HANDOVER_BUFFER_S
-        while kept[0][0] < cutoff:
+        while kept and kept[0][0] < cutoff:
             kept.popleft()
+
+    def gained(self, now: float, previous_owner: str | None) -> None:
+        """Given this instance at ``now`` by ``previous_owner`` (None: by no live instance)."""
+        self.blocks.clear()
+        self.gained_at = now
+        self.previous_owner = previous_owner
+        self.asked_at = None
+        self.backfill = None
 
 
 class NavigationService:
@@ -363,7 +435,6 @@ class NavigationService:
         )
         self.standby: DeviceTable[Standby] = DeviceTable(limits.max_devices, limits.device_idle_s)
         self.states: dict[str, messages.NavState] = {}
-        self._state_arrival: dict[str, float] = {}
         self.instances: set[str] = {self.instance}
         self._owners: dict[str, str | None] = {}
         self._membership = threading.Lock()
@@ -377,7 +448,10 @@ class NavigationService:
         self._arrived_mag: list[tuple[str, bytes]] = []
         self._columns: bulk_decode.Columns | None = None
         self._key_devices: dict[str, str] = {}
-        self._mag: PolledSubscriber | None = None
+        self.present: set[str] = set()
+        self._followed: set[str] = set()
+        self._group: SubscriberGroup | None = None
+        self._reconcile_due = False
         self._pose_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
         self._flushing = threading.Lock()
 
@@ -400,79 +474,196 @@ class NavigationService:
             old, old_instances = self._owners, self.instances
             self.instances = set(instances) | {self.instance}
             self._owners = {}
-            known = set(old) | {name for name, _ in self.standby.items()}
+            known = set(old) | set(self.present) | {name for name, _ in self.standby.items()}
             for device in known:
                 before = old.get(device) or placement.owner(device, old_instances)
                 after = self._owners[device] = placement.owner(device, self.instances)
                 if after == self.instance and before != self.instance:
                     standby, _ = self.standby.get(device, Standby)
-                    standby.gained_at = now
-                    standby.previous_owner = before if before in self.instances else None
+                    standby.gained(now, before if before in self.instances else None)
         self.service.log.info("instances=%s", ",".join(sorted(self.instances)))
+        self._reconcile()
+
+    def set_present(self, devices: set[str]) -> None:
+        """The devices whose imu has a source now (membership.PresentDevices). A device new to
+        this instance that it owns waits (at most TAKEOVER_WAIT_S) for a final state from the
+        instance that would own it without this one, which may be navigating it."""
+        now = time.monotonic()
+        with self._membership:
+            others = self.instances - {self.instance}
+            for device in set(devices) - self.present:
+                if device in self.devices or device in self.standby:
+                    continue
+                if others and placement.owner(device, self.instances) == self.instance:
+                    standby, _ = self.standby.get(device, Standby)
+                    standby.gained(now, placement.owner(device, others))
+            self.present = set(devices)
+        self._reconcile()
+
+    def _reconcile(self) -> None:
+        """Ask the subscription thread to follow the devices owned now (``_follow_owned``)."""
+        self._reconcile_due = True
+        if self._group is not None:
+            self._group.wake()
+
+    def _follow_owned(self) -> None:
+        """On the subscription thread, before a round: subscribe to the imu and mag/corrected of
+        each present device this instance owns, and drop those of the others (giving away, with
+        a final state, those navigated here). A device navigated here stays followed while it
+        is owned, present or not, until it expires."""
+        if not self._reconcile_due or self._group is None:
+            return
+        self._reconcile_due = False
+        group, ns = self._group, self.service.namespace
+        with self._flushing:
+            navigated = {name for name, _ in self.devices.items()}
+            owned = {d for d in self.present | navigated if self.owner(d) == self.instance}
+            for dev in sorted(self._followed - owned):
+                group.discard(keys.imu(ns, dev))
+                group.discard(keys.mag_corrected(ns, dev))
+                self._followed.discard(dev)
+                self.standby.pop(dev)
+            for dev in sorted(navigated - owned):
+                self._give(dev)
+            for dev in sorted(owned - self._followed):
+                self.service.follow(
+                    group, keys.imu(ns, dev), self.on_imu_payload, capacity=IMU_CHANNEL_SAMPLES
+                )
+                self.service.follow(
+                    group,
+                    keys.mag_corrected(ns, dev),
+                    self.on_mag_payload,
+                    capacity=MAG_RING_SAMPLES,
+                    newest=True,
+                )
+                self._followed.add(dev)
+            self.service.log.info(
+                "following devices=%d present=%d", len(self._followed), len(self.present)
+            )
 
     # devices ------------------------------------------------------------------------------
-    def _take(self, dev: str, standby: Standby | None) -> tuple[DeviceNavigation, Publisher]:
-        """Start navigating ``dev``: from the latest state another instance published, then the
-        samples kept since it; from the origin when there is none."""
+    def _take(self, dev: str, standby: Standby | None) -> list[messages.ImuBlock]:
+        """Start navigating ``dev``: from the latest state another instance published (from the
+        origin when there is none), then the samples fetched from the source's backfill after
+        it; the blocks that came live meanwhile are returned, left out where they are not
+        after what was run, to be navigated (with their poses) as if they came now."""
         ns = self.service.namespace
 
         def make() -> tuple[DeviceNavigation, Publisher]:
             navigation = DeviceNavigation(dev, self.params, self.max_rate_hz, self.restart_gap_s)
             return navigation, self.service.publisher(keys.pose(ns, dev))
 
-        (navigation, publisher), new = self.devices.get(dev, make)
+        (navigation, _), new = self.devices.get(dev, make)
+        live = _in_time_order([block for _, block in standby.blocks] if standby else [])
         if not new:
-            return navigation, publisher
+            return live
         self.service.count("devices")
         state = self.states.get(dev)
-        payloads = list(standby.payloads) if standby is not None else []
-        replayed = 0
         if state is not None:
             navigation.restore(state)
-        for _, payload in payloads:
-            try:
-                block = messages.decode(payload, "imu")
-                check_message(block, self.service.limits)
-            except messages.PayloadError:
-                continue
-            if state is not None:
-                later = block.t_device > state.t_device
-                if not later.any():
-                    continue
-                if not later.all():
-                    block = messages.take(block, later)
-            navigation.add_imu(block)
-            replayed += len(block)
-        if standby is not None:
-            standby.payloads.clear()
-            standby.gained_at = None
-        if state is not None or payloads:
+        fetched, refused = _imu_blocks(
+            (standby.backfill or []) if standby else [], self.service.limits
+        )
+        for exc in refused:
+            self.service.reject(backfill.backfill_key(keys.imu(ns, dev)), exc)
+        after = state.t_device if state is not None else -np.inf
+        backfilled = 0
+        until = float(live[0].t_device[0]) if live else math.inf
+        for block in _in_time_order(fetched):
+            kept = _between(block, after, until)
+            if kept is not None:
+                navigation.add_imu(kept)
+                after = float(kept.t_device[-1])
+                backfilled += len(kept)
+        live = [b for b in (_between(block, after) for block in live) if b is not None]
+        self.service.count("imu_samples", backfilled)
+        if state is not None:
             self.service.count("handovers")
-            self.service.count("handover_replayed_samples", replayed)
+        self.service.count("backfilled_samples", backfilled)
+        self.service.count("handover_replayed_samples", sum(len(block) for block in live))
         self.service.log.info(
-            "device=%s taken state_from=%s state_t=%s replayed=%d",
+            "device=%s taken state_from=%s state_t=%s backfilled=%d live=%d",
             dev,
             state.instance if state else None,
             f"{state.t_device:.3f}" if state else None,
-            replayed,
+            backfilled,
+            len(live),
         )
-        return navigation, publisher
+        return live
+
+    def _backfill_range(self, dev: str, standby: Standby) -> tuple[int, int] | None | bool:
+        """The counters to fetch before the first live sample of ``dev``: from the device time
+        of its last state (else NEW_DEVICE_BACKFILL_S back, and at most ``restart_gap_s``),
+        converted to counters at the rate the live samples show, with a margin
+        (BACKFILL_MARGIN_COUNTS); None when there is nothing to fetch, False while too few
+        samples came to tell the rate."""
+        times: list[float] = []
+        counters: list[int] = []
+        for block in _in_time_order([block for _, block in standby.blocks]):
+            times.extend(block.t_device.tolist())
+            counters.extend(block.counter.tolist())
+        if len(times) < 2 or times[-1] <= times[0] or counters[-1] <= counters[0]:
+            return False
+        counts_per_s = (counters[-1] - counters[0]) / (times[-1] - times[0])
+        state = self.states.get(dev)
+        gap_s = times[0] - state.t_device if state is not None else NEW_DEVICE_BACKFILL_S
+        gap_s = min(gap_s, self.restart_gap_s)
+        if gap_s <= 0 or counters[0] <= 0:
+            return None
+        span = math.ceil(gap_s * counts_per_s) + BACKFILL_MARGIN_COUNTS
+        return max(0, counters[0] - span), counters[0] - 1
+
+    def _ask_backfill(self, dev: str, standby: Standby) -> None:
+        """Fetch what ``_backfill_range`` says on a thread of its own; the payloads land in
+        ``standby.backfill`` (an empty list when nothing is fetched or the source has none)."""
+        wanted = self._backfill_range(dev, standby)
+        if wanted is False:
+            if standby.blocks and time.monotonic() - standby.blocks[0][0] < TAKEOVER_WAIT_S:
+                return
+            wanted = None
+        standby.asked_at = time.monotonic()
+        if wanted is None or self.service.session is None:
+            standby.backfill = []
+            return
+        key = keys.imu(self.service.namespace, dev)
+        selector = f"{backfill.backfill_key(key)}?{backfill.range_parameters(*wanted)}"
+        session = self.service.session
+
+        def fetch() -> None:
+            payloads: list[bytes] = []
+            try:
+                for reply in session.get(
+                    selector,
+                    timeout=BACKFILL_TIMEOUT_S,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                ):
+                    if reply.ok is not None:
+                        payloads.append(bus.sample_bytes(reply.ok))
+                    else:
+                        self.service.count("backfill_refused")
+            except Exception as exc:
+                self.service.log.warning("backfill_failed device=%s error=%r", dev, exc)
+            standby.backfill = payloads
+
+        threading.Thread(target=fetch, name=f"backfill:{dev}", daemon=True).start()
 
     def _give(self, dev: str) -> None:
-        """Stop navigating ``dev`` (another instance owns it now), sending its final state; its
-        samples not navigated yet are left to the new owner (which has them too)."""
+        """Stop navigating ``dev`` (another instance owns it now), sending its final state,
+        which names the new owner; its samples not navigated yet are left to the new owner
+        (which fetches them from the source)."""
         self._pending.pop(dev, None)
         entry = self.devices.pop(dev)
         if entry is None:
             return
         navigation, publisher = entry
         self.service.count("devices_given")
-        self._publish_state(navigation)
+        given_to = self.owner(dev)
+        self._publish_state(navigation, given_to)
         self.service.drop_publisher(publisher)
-        self.service.log.info("device=%s given to=%s", dev, self.owner(dev))
+        self.service.log.info("device=%s given to=%s", dev, given_to)
 
-    def _publish_state(self, navigation: DeviceNavigation) -> None:
-        state = navigation.state_message(self.instance)
+    def _publish_state(self, navigation: DeviceNavigation, given_to: str | None = None) -> None:
+        state = navigation.state_message(self.instance, given_to)
         if state is None:
             return
         publisher = self._state_publishers.get(navigation.device)
@@ -484,12 +675,13 @@ class NavigationService:
 
     def _ready_to_take(self, standby: Standby, dev: str) -> bool:
         """Whether a device given to this instance may be taken now: at once when its previous
-        owner is gone, else once its final state came or TAKEOVER_WAIT_S passed."""
+        owner is gone, else once that owner's final state naming this instance came or
+        TAKEOVER_WAIT_S passed."""
         if standby.gained_at is None or standby.previous_owner not in self.instances:
             return True
         state = self.states.get(dev)
         if state is not None and state.instance == standby.previous_owner:
-            if self._state_arrival.get(dev, -np.inf) >= standby.gained_at:
+            if state.given_to == self.instance:
                 return True
         return time.monotonic() - standby.gained_at >= TAKEOVER_WAIT_S
 
@@ -506,7 +698,6 @@ class NavigationService:
                 self._owners.pop(name, None)
         for name, _ in self.standby.expire():
             self.states.pop(name, None)
-            self._state_arrival.pop(name, None)
             with self._membership:
                 self._owners.pop(name, None)
 
@@ -566,21 +757,31 @@ class NavigationService:
         self._admit(lambda k, b: self._route_imu(k, payload, b), key, block)
 
     def _navigates(self, dev: str, payloads: list[bytes]) -> bool:
-        """Whether this instance navigates ``dev`` now; when not, its ``payloads`` are kept
-        undecoded for a hand-over (and the device given away if it was navigated here)."""
+        """Whether ``payloads`` of ``dev`` are to be navigated now. A device owned elsewhere
+        (its subscription not dropped yet) is given away if it was navigated here, and its
+        payloads counted as ``imu_not_owned``. The payloads of a device being taken up are
+        kept until its backfill is fetched, then navigated with it (``_take``)."""
         if self.owner(dev) != self.instance:
             if dev in self.devices:
                 self._give(dev)
-            standby, _ = self.standby.get(dev, Standby)
-            standby.keep(payloads, time.monotonic())
+            self.service.count("imu_not_owned", len(payloads))
             return False
-        if dev not in self.devices:
-            standby = self.standby.find(dev)
-            if standby is not None and not self._ready_to_take(standby, dev):
-                standby.keep(payloads, time.monotonic())
+        if dev in self.devices:
+            return True
+        self.devices.admit(dev)
+        now = time.monotonic()
+        standby, _ = self.standby.get(dev, Standby)
+        blocks, refused = _imu_blocks(payloads, self.service.limits)
+        for exc in refused:
+            self.service.reject(keys.imu(self.service.namespace, dev), exc)
+        standby.keep(blocks, now)
+        if standby.backfill is None:
+            if standby.asked_at is None and self._ready_to_take(standby, dev):
+                self._ask_backfill(dev, standby)
+            if standby.backfill is None:
                 return False
-            self.devices.admit(dev)
-        return True
+        self._pending.setdefault(dev, []).extend(self._take(dev, self.standby.pop(dev)))
+        return False
 
     def _route_imu(self, key: str, payload: bytes, block: messages.ImuBlock) -> None:
         """A decoded block, queued for its device when this instance navigates it."""
@@ -672,8 +873,6 @@ class NavigationService:
         taken here, on the thread that pairs them, rather than by a thread of their own
         contending for the GIL while a pose is put."""
         with self._flushing:
-            if self._mag is not None:
-                self._mag.drain()
             self._pair_arrived_mag()
             self._route_arrived()
             self._navigate_pending()
@@ -718,7 +917,10 @@ class NavigationService:
     def _navigate(
         self, dev: str, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
     ) -> None:
-        entry = self.devices.find(dev) or self._take(dev, self.standby.pop(dev))
+        entry = self.devices.find(dev)
+        if entry is None:
+            self._take(dev, self.standby.pop(dev))
+            entry = self.devices.find(dev)
         device, publisher = entry
         restarts = device.restarts
         row = device.add_samples(t, acc, gyr, counter)
@@ -762,7 +964,6 @@ class NavigationService:
             return
         if state.device in self.states or len(self.states) < self.service.limits.max_devices:
             self.states[state.device] = state
-            self._state_arrival[state.device] = time.monotonic()
 
     def details(self) -> dict[str, Any]:
         """Readiness, the live instances, and each owned device's filter status."""
@@ -771,6 +972,8 @@ class NavigationService:
             "params": dataclasses.asdict(self.params),
             "instances": sorted(self.instances),
             "standby_devices": len(self.standby),
+            "present_devices": len(self.present),
+            "followed_devices": len(self._followed),
             "devices": {name: d.details() for name, (d, _) in self.devices.items()},
         }
 
@@ -778,24 +981,30 @@ class NavigationService:
         """Subscribe, watch the other instances, compile the kernel meanwhile, and serve until
         SIGINT or SIGTERM."""
         ns = self.service.namespace
-        with self.service:
+        self.service.start(announce=False)
+        try:
             self.service.add_details(self.details)
             self.service.add_periodic(self.expire_devices)
             assert self.service.session is not None
+            self.service.subscribe(
+                keys.all_devices(ns, "nav/state"), self.on_state, kind="nav_state"
+            )
             watcher = LiveInstances(
                 self.service.session, ns, SERVICE, self.instance, self.set_instances
             )
             watcher.start()
-            self.service.subscribe(
-                keys.all_devices(ns, "nav/state"), self.on_state, kind="nav_state"
+            self._group = self.service.subscriber_group(
+                flush=self.flush_imu, prepare=self._follow_owned, name="sub:devices"
             )
-            self.service.subscribe(
-                keys.all_devices(ns, "imu"), self.on_imu_payload, kind=None, flush=self.flush_imu
+            present = PresentDevices(
+                self.service.session, ns, self.set_present, self.service.limits.max_devices
             )
-            self._mag = self.service.subscribe_polled(
-                keys.all_devices(ns, "mag/corrected"), self.on_mag_payload, kind=None
-            )
+            present.start()
+            self.service.announce()
             threading.Thread(target=self._become_ready, name="kernel-ready", daemon=True).start()
             self.service.wait()
+            present.close()
             watcher.close()
+        finally:
+            self.service.close()
         return 0

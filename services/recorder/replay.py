@@ -17,6 +17,7 @@ from pathlib import Path
 
 import zenoh
 
+from common import bus
 from common.io import mcap_reader
 from services.recorder import schemas
 
@@ -113,10 +114,12 @@ def replay(
 
     Before the first message on a key, wait up to ``match_timeout_s`` for a subscriber to be known
     (a fresh session learns of remote subscribers shortly after it opens); the timing is shifted by
-    that wait.
+    that wait. An imu key's presence token (bus.declare_presence) is declared before that wait,
+    so that a consumer which subscribes device by device (navigation) is among those waited for.
     """
     reader, selected = bus_messages(path, key_matcher(key_expr))
     publishers: dict[str, zenoh.Publisher] = {}
+    presence: list[zenoh.LivelinessToken] = []
     per_key: dict[str, int] = {}
     first_publish: int | None = None
     start = time.monotonic()
@@ -137,6 +140,9 @@ def replay(
             publisher = publishers[key] = session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
+            token = bus.declare_presence(session, key)
+            if token is not None:
+                presence.append(token)
             waited = _wait_matching(publisher, match_timeout_s, stopping)
             start += waited
             if waited >= match_timeout_s:
@@ -144,8 +150,8 @@ def replay(
         publisher.put(message.data)
         per_key[key] = per_key.get(key, 0) + 1
         sent += 1
-    for publisher in publishers.values():
-        publisher.undeclare()
+    for entity in [*presence, *publishers.values()]:
+        entity.undeclare()
     result = reader.result
     if not result.complete and not stopping():
         log.warning(

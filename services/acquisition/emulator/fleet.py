@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from common import keys, messages
+from common import backfill, keys, messages
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, SensorData, simulate
 
@@ -108,17 +108,25 @@ def publish_fleet(
     """Put the fleet's samples on the bus in real time (each tick every device's sample, then
     the magnetometer every ``mag_every``-th), with BLOCK congestion control as acquisition does;
     with ``block`` > 1 the imu samples go as blocks of that many, each put when its last sample
-    is due (acquisition's ``--block``). Returns the send time (Unix s) of each device's imu
+    is due (acquisition's ``--block``). Like acquisition, each device's imu stream has its
+    presence token and its backfill queryable (``{key}/backfill``, answered with the payloads
+    sent so far, as they were sent). Returns the send time (Unix s) of each device's imu
     samples, (devices, samples), NaN for those not sent."""
-    from common.bus import declare_publisher
+    from common.bus import declare_presence, declare_publisher
 
     count = min(samples or fleet.samples, fleet.samples)
     mag_stream = "mag/corrected" if corrected_mag else "mag/raw"
-    imu_pubs = [declare_publisher(session, keys.imu(namespace, n)) for n in fleet.names]
+    imu_keys = [keys.imu(namespace, n) for n in fleet.names]
+    imu_pubs = [declare_publisher(session, key) for key in imu_keys]
     mag_pubs = [
         declare_publisher(session, keys.device_key(namespace, n, mag_stream)) for n in fleet.names
     ]
     sent = np.full((fleet.devices, count), np.nan)
+    backfill_queryable = session.declare_queryable(
+        backfill.backfill_key(keys.all_devices(namespace, "imu")),
+        lambda query: _answer_backfill(query, fleet, namespace, sent, block),
+    )
+    presence = [declare_presence(session, key) for key in imu_keys]
     period = 1.0 / fleet.rate_hz
     start = time.monotonic()
     try:
@@ -139,6 +147,29 @@ def publish_fleet(
                 if with_mag:
                     mag_pubs[device].put(fleet.mag_payload(device, index, now, corrected_mag))
     finally:
-        for publisher in imu_pubs + mag_pubs:
-            publisher.undeclare()
+        for entity in [*presence, backfill_queryable, *imu_pubs, *mag_pubs]:
+            entity.undeclare()
     return sent
+
+
+def _answer_backfill(query, fleet: FleetWalk, namespace: str, sent: np.ndarray, block: int) -> None:
+    """Answer ``{key}/backfill?from=A;to=B`` with the imu payloads already sent whose counters
+    (the sample indices) meet [A, B], each as it was sent; an error reply for a bad range or a
+    device not in the fleet."""
+    with query:
+        stream_key = backfill.stream_of_backfill(str(query.key_expr)) or ""
+        parsed = keys.parse_device_key(namespace, stream_key)
+        try:
+            if parsed is None or parsed[0] not in fleet.names:
+                raise ValueError(f"no such device in the fleet: {stream_key}")
+            first, last = backfill.parse_range(dict(query.parameters))
+        except ValueError as exc:
+            query.reply_err(str(exc).encode())
+            return
+        device = fleet.names.index(parsed[0])
+        times = sent[device]
+        first, last = max(first, 0), min(last, len(times) - 1)
+        for end in range(first // block * block + block - 1, last + block, block):
+            if end >= len(times) or not np.isfinite(times[end]):
+                break
+            query.reply(query.key_expr, fleet.imu_payload(device, end, float(times[end]), block))

@@ -1,0 +1,247 @@
+"""Subscribing device by device on real loopback sessions: a SubscriberGroup reads many keys on
+one thread, imu sources declare their devices' presence tokens, PresentDevices follows them,
+and the fleet emulator answers backfill queries as acquisition does."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import wait_until
+
+from common import backfill, bus, keys, messages
+from services.acquisition.emulator.fleet import FleetWalk, publish_fleet
+from services.membership import PresentDevices
+from services.runtime import Service
+
+NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+"""Backfill replies share one key: the default consolidation would keep only the latest."""
+
+
+def ask_backfill(session: zenoh.Session, key: str, parameters: str, timeout: float = 5.0) -> list:
+    """The replies of the backfill queryable of ``key`` to ``parameters``."""
+    selector = f"{backfill.backfill_key(key)}?{parameters}"
+    return list(session.get(selector, timeout=timeout, consolidation=NO_CONSOLIDATION))
+
+
+def imu_replies(replies: list) -> list[messages.ImuBlock]:
+    return [messages.decode(r.ok.payload.to_bytes(), "imu") for r in replies if r.ok]
+
+
+def open_session(endpoint: str) -> zenoh.Session:
+    return zenoh.open(bus.make_config(connect=[endpoint]))
+
+
+class Seen:
+    """What a group's handlers and flush saw, and on which threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.samples: list[tuple[str, bytes]] = []
+        self.threads: set[str] = set()
+        self.flushes = 0
+        self.errors: list[tuple[str, str]] = []
+
+    def handler(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload == b"raise":
+            raise ValueError("a handler that fails")
+        with self.lock:
+            self.samples.append((str(sample.key_expr), payload))
+            self.threads.add(threading.current_thread().name)
+
+    def on_error(self, sample: zenoh.Sample, exc: BaseException) -> None:
+        with self.lock:
+            self.errors.append((str(sample.key_expr), str(exc)))
+
+    def flush(self) -> None:
+        with self.lock:
+            self.flushes += 1
+
+    def payloads(self, key: str) -> list[bytes]:
+        with self.lock:
+            return [p for k, p in self.samples if k == key]
+
+
+def test_a_group_reads_only_the_keys_it_follows_on_one_thread_and_flushes_after_rounds(
+    router_endpoint,
+):
+    seen = Seen()
+    with open_session(router_endpoint) as reader, open_session(router_endpoint) as writer:
+        group = bus.SubscriberGroup(reader, seen.flush, name="group-under-test")
+        try:
+            for dev in ("a", "b"):
+                assert group.add(f"t/{dev}", seen.handler, zenoh.handlers.FifoChannel(64),
+                                 seen.on_error)  # fmt: skip
+            assert not group.add("t/a", seen.handler, zenoh.handlers.FifoChannel(64))
+            assert group.keys == {"t/a", "t/b"}
+            publishers = {
+                dev: writer.declare_publisher(
+                    f"t/{dev}", congestion_control=zenoh.CongestionControl.BLOCK
+                )
+                for dev in ("a", "b", "c")
+            }
+            assert wait_until(
+                lambda: (
+                    publishers["a"].matching_status.matching
+                    and publishers["b"].matching_status.matching
+                ),
+                10,
+            )
+            for i in range(50):
+                for dev, publisher in publishers.items():
+                    publisher.put(f"{dev}{i}".encode())
+            publishers["a"].put(b"raise")
+            assert wait_until(lambda: len(seen.payloads("t/b")) == 50 and seen.errors, 10)
+            assert seen.payloads("t/a") == [f"a{i}".encode() for i in range(50)]
+            assert seen.payloads("t/c") == []
+            assert seen.threads == {"group-under-test"}
+            assert seen.errors == [("t/a", "a handler that fails")]
+            assert 1 <= seen.flushes <= 101
+            assert group.discard("t/a") and not group.discard("t/a")
+            assert group.keys == {"t/b"}
+            for i in range(50, 60):
+                for dev in ("a", "b"):
+                    publishers[dev].put(f"{dev}{i}".encode())
+            assert wait_until(lambda: len(seen.payloads("t/b")) == 60, 10)
+            time.sleep(0.2)
+            assert len(seen.payloads("t/a")) == 50
+        finally:
+            group.close()
+        assert group.keys == set()
+        assert not group.add("t/d", seen.handler, zenoh.handlers.FifoChannel(4))
+
+
+def test_a_group_runs_prepare_before_each_round_on_its_own_thread(router_endpoint):
+    """``prepare`` may add keys (as navigation does when it gains a device); an idle group
+    runs it at once when woken."""
+    seen = Seen()
+    wanted: list[str] = []
+    prepared_on: set[str] = set()
+    with open_session(router_endpoint) as reader, open_session(router_endpoint) as writer:
+        group: bus.SubscriberGroup | None = None
+
+        def prepare() -> None:
+            prepared_on.add(threading.current_thread().name)
+            for key in wanted:
+                if group is not None and key not in group.keys:
+                    group.add(key, seen.handler, zenoh.handlers.FifoChannel(16))
+
+        group = bus.SubscriberGroup(reader, seen.flush, prepare, name="prepared")
+        try:
+            wanted.append("t/late")
+            group.wake()
+            assert wait_until(lambda: group.keys == {"t/late"}, 5)
+            publisher = writer.declare_publisher("t/late")
+            assert wait_until(lambda: publisher.matching_status.matching, 10)
+            publisher.put(b"x")
+            assert wait_until(lambda: seen.payloads("t/late") == [b"x"], 5)
+        finally:
+            group.close()
+    assert prepared_on == {"prepared"}
+
+
+def present_devices(session: zenoh.Session, most: int = 8) -> tuple[PresentDevices, list]:
+    changes: list[set[str]] = []
+    watch = PresentDevices(session, "magstep", changes.append, most)
+    watch.start()
+    return watch, changes
+
+
+def test_an_imu_publisher_declares_its_device_present_for_as_long_as_it_lasts(router_endpoint):
+    with open_session(router_endpoint) as watcher_session:
+        watch, _ = present_devices(watcher_session)
+        try:
+            service = Service("acquisition", bus.BusSettings(connect=(router_endpoint,)),
+                              instance="presence-test")  # fmt: skip
+            with service:
+                imu = service.publisher(keys.imu("magstep", "dev1"))
+                service.publisher(keys.mag_raw("magstep", "dev1"))
+                service.publisher(keys.imu("elsewhere", "dev9"))
+                assert wait_until(lambda: watch.names == {"dev1"}, 10), watch.names
+                service.drop_publisher(imu)
+                assert wait_until(lambda: watch.names == set(), 10), watch.names
+                service.publisher(keys.imu("magstep", "dev2"))
+                assert wait_until(lambda: watch.names == {"dev2"}, 10), watch.names
+            assert wait_until(lambda: watch.names == set(), 10), watch.names
+        finally:
+            watch.close()
+        assert bus.declare_presence(watcher_session, keys.mag_raw("magstep", "dev1")) is None
+
+
+def test_present_devices_keeps_at_most_its_limit_and_counts_the_others(router_endpoint):
+    with open_session(router_endpoint) as source, open_session(router_endpoint) as other:
+        tokens = [bus.declare_presence(source, keys.imu("magstep", f"d{k}")) for k in range(3)]
+        assert all(token is not None for token in tokens)
+        time.sleep(0.3)
+        watch, changes = present_devices(other, most=2)
+        try:
+            assert len(watch.names) == 2 and watch.names < {"d0", "d1", "d2"}
+            assert watch.ignored >= 1
+            gone = sorted(watch.names)[0]
+            tokens[int(gone[1:])].undeclare()
+            assert wait_until(lambda: gone not in watch.names, 10), watch.names
+            assert changes[-1] == watch.names
+        finally:
+            watch.close()
+
+
+def test_the_fleet_answers_backfill_with_what_it_sent_as_it_sent_it(router_endpoint):
+    fleet = FleetWalk(2, 2.0, 100.0)
+    with open_session(router_endpoint) as source, open_session(router_endpoint) as asker:
+        watch, _ = present_devices(asker)
+        sent: list[np.ndarray] = []
+        stop = threading.Event()
+        thread = threading.Thread(
+            target=lambda: sent.append(publish_fleet(source, fleet, "magstep", stop=stop.is_set))
+        )
+        thread.start()
+        try:
+            assert wait_until(lambda: watch.names == set(fleet.names), 10), watch.names
+            time.sleep(0.6)
+            key = keys.imu("magstep", fleet.names[1])
+            blocks = imu_replies(ask_backfill(asker, key, backfill.range_parameters(10, 19)))
+            assert [b.counter.tolist() for b in blocks] == [[c] for c in range(10, 20)]
+            assert all(b.device == fleet.names[1] for b in blocks)
+            np.testing.assert_array_equal(
+                np.concatenate([b.t_device for b in blocks]), fleet.data[1].t[10:20]
+            )
+            beyond = ask_backfill(asker, key, backfill.range_parameters(150, 10_000))
+            assert not any(r.ok for r in beyond)  # not sent yet
+            errors = {
+                (key, "from=3"): "needs from= and to=",
+                (key, "from=9;to=2"): "range is empty",
+                (keys.imu("magstep", "not-in-fleet"), "from=0;to=5"): "no such device",
+            }
+            for (asked, parameters), reason in errors.items():
+                (reply,) = ask_backfill(asker, asked, parameters)
+                assert reply.ok is None and reason in reply.err.payload.to_bytes().decode()
+        finally:
+            stop.set()
+            thread.join(10)
+            watch.close()
+        assert sent
+
+
+@pytest.mark.parametrize(("block", "wanted", "ends"), [(4, (5, 9), [7, 11]), (3, (0, 2), [2])])
+def test_the_fleet_answers_backfill_in_the_blocks_it_sent(router_endpoint, block, wanted, ends):
+    fleet = FleetWalk(1, 1.0, 100.0)
+    with open_session(router_endpoint) as source, open_session(router_endpoint) as asker:
+        publish_fleet(source, fleet, "magstep", samples=40, block=block)
+        # the queryable went with the publisher: a fleet that stopped answers nothing
+        key = keys.imu("magstep", fleet.names[0])
+        assert not ask_backfill(asker, key, backfill.range_parameters(*wanted), timeout=1)
+        thread = threading.Thread(
+            target=lambda: publish_fleet(source, fleet, "magstep", samples=40, block=block)
+        )
+        thread.start()
+        try:
+            time.sleep(0.3)
+            blocks = imu_replies(ask_backfill(asker, key, backfill.range_parameters(*wanted)))
+        finally:
+            thread.join(10)
+        assert [int(b.counter[-1]) for b in blocks] == ends
+        assert all(len(b) == block for b in blocks)
