@@ -222,23 +222,29 @@ def test_a_flood_of_devices_is_bounded_and_expires(system):
     baseline = quiet_gap_s(system)
     since = time.monotonic()
     pubs = {}
+    tokens = []
     sent = 0
     start = time.monotonic()
+    for k in range(3_000):  # each with its presence, as a source must declare it
+        key = keys.imu(NS, f"fake{k:04d}")
+        pubs[key] = system.session.declare_publisher(key)
+        tokens.append(bus.declare_presence(system.session, key))
+    time.sleep(1.0)
     for round_ in range(6):
         for k in range(3_000):
             name = f"fake{k:04d}"
-            key = keys.imu(NS, name)
-            pub = pubs.get(key) or pubs.setdefault(key, system.session.declare_publisher(key))
-            pub.put(imu_payload(name, 1, t0=round_ * 0.0025, counter0=round_))
+            pubs[keys.imu(NS, name)].put(imu_payload(name, 1, t0=round_ * 0.0025, counter0=round_))
             sent += 1
     print(f"\ndevice flood: {sent} messages for 3000 devices in {time.monotonic() - start:.1f} s")
-    for pub in pubs.values():
-        pub.undeclare()
+    for entity in [*tokens, *pubs.values()]:
+        entity.undeclare()
     time.sleep(1.0)
     navigation = system.entry("navigation")
     devices = navigation["details"]["devices"]
     assert len(devices) <= MAX_DEVICES
-    assert navigation["details"]["rejected_by_reason"].get("too_many_devices", 0) > 0
+    assert DEVICE in devices
+    # the devices beyond the limit are not even followed
+    assert navigation["details"]["present_ignored"] >= 3_000 - MAX_DEVICES
     size = len(json.dumps(status_entries(system.endpoint)))
     print(f"status --json: {size} bytes with the flood's devices held")
     assert size < 200_000

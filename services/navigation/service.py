@@ -451,6 +451,7 @@ class NavigationService:
         self.present: set[str] = set()
         self._followed: set[str] = set()
         self._group: SubscriberGroup | None = None
+        self._presence: PresentDevices | None = None
         self._reconcile_due = False
         self._pose_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
         self._flushing = threading.Lock()
@@ -696,6 +697,7 @@ class NavigationService:
             self.service.log.info("device=%s expired idle_s=%.0f", name, self.devices.idle_s)
             with self._membership:
                 self._owners.pop(name, None)
+            self._reconcile()
         for name, _ in self.standby.expire():
             self.states.pop(name, None)
             with self._membership:
@@ -973,6 +975,7 @@ class NavigationService:
             "instances": sorted(self.instances),
             "standby_devices": len(self.standby),
             "present_devices": len(self.present),
+            "present_ignored": self._presence.ignored if self._presence is not None else 0,
             "followed_devices": len(self._followed),
             "devices": {name: d.details() for name, (d, _) in self.devices.items()},
         }
@@ -996,7 +999,7 @@ class NavigationService:
             self._group = self.service.subscriber_group(
                 flush=self.flush_imu, prepare=self._follow_owned, name="sub:devices"
             )
-            present = PresentDevices(
+            present = self._presence = PresentDevices(
                 self.service.session, ns, self.set_present, self.service.limits.max_devices
             )
             present.start()
