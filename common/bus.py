@@ -470,7 +470,11 @@ class PolledSubscriber(_Subscription):
 
 IDLE_POLL_S = 0.0005
 """How long a SubscriberGroup's thread sleeps after a round that found nothing: the most a
-sample waits beyond its arrival when the group was idle."""
+sample waits beyond its arrival while its streams flow."""
+IDLE_BACKOFF_ROUNDS = 200
+IDLE_BACKOFF_S = 0.005
+"""After IDLE_BACKOFF_ROUNDS empty rounds in a row (0.1 s without a sample), the thread sleeps
+IDLE_BACKOFF_S instead: polling every 0.5 ms costs about 5 % of a core with nothing coming."""
 
 
 class SubscriberGroup:
@@ -482,7 +486,8 @@ class SubscriberGroup:
     Each round the thread calls ``prepare()`` (where the owner may add or discard keys), takes
     what waits in every channel (at most ``max_batch`` per key), hands each sample to its
     handler through ``on_error`` as ChannelSubscriber does, and then calls ``flush()`` when it
-    took any; after an empty round it sleeps IDLE_POLL_S. A FifoChannel holds a publisher back
+    took any; after an empty round it sleeps IDLE_POLL_S (IDLE_BACKOFF_S once it has been idle
+    for IDLE_BACKOFF_ROUNDS rounds). A FifoChannel holds a publisher back
     when it is full (BLOCK); a RingChannel drops its oldest instead.
     """
 
@@ -560,6 +565,7 @@ class SubscriberGroup:
 
     def _run(self) -> None:
         most = self._max_batch
+        empty_rounds = 0
         while not self._closed.is_set():
             if self._prepare is not None:
                 try:
@@ -569,23 +575,31 @@ class SubscriberGroup:
             members = self._members_now()
             taken = 0
             for channel, handler, on_error in members:
+                try:
+                    sample = channel.try_recv()
+                except Exception:  # closed: the subscriber was undeclared
+                    continue
+                if sample is None:
+                    continue
                 for _ in range(most):
+                    _handle(handler, on_error, sample)
+                    taken += 1
                     try:
                         sample = channel.try_recv()
-                    except Exception:  # closed: the subscriber was undeclared
+                    except Exception:
                         break
                     if sample is None:
                         break
-                    _handle(handler, on_error, sample)
-                    taken += 1
             if taken:
+                empty_rounds = 0
                 if self._flush is not None:
                     try:
                         self._flush()
                     except Exception:
                         log.exception("flush_error group=%s", self._thread.name)
             elif members:
-                time.sleep(IDLE_POLL_S)
+                empty_rounds += 1
+                time.sleep(IDLE_POLL_S if empty_rounds < IDLE_BACKOFF_ROUNDS else IDLE_BACKOFF_S)
             else:
                 self._woken.wait(0.1)
                 self._woken.clear()
