@@ -16,13 +16,13 @@ import socket
 import ssl
 import threading
 import time
-from collections.abc import Callable, MutableMapping, Sequence
+from collections.abc import Callable, Iterable, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
-from common import keys, messages
+from common import backfill, keys, messages
 
 log = logging.getLogger("magstep.bus")
 
@@ -344,6 +344,22 @@ def sample_bytes(sample: zenoh.Sample) -> bytes:
 def query_params(query: zenoh.Query) -> dict[str, str]:
     """The selector parameters of a query as a dict (``?version=3;history`` -> ...)."""
     return dict(query.parameters)
+
+
+def reply_backfill(query: zenoh.Query, between: Callable[[int, int], Iterable[bytes]]) -> int:
+    """Answer a backfill query (``?from=A;to=B``, common.backfill) with the payloads
+    ``between(A, B)`` gives, each on the asked key, or with an error reply naming what is wrong
+    with the range; the number of payloads sent. The caller finishes the query."""
+    try:
+        first, last = backfill.parse_range(query_params(query))
+    except ValueError as exc:
+        query.reply_err(str(exc).encode())
+        return 0
+    sent = 0
+    for payload in between(first, last):
+        query.reply(query.key_expr, payload)
+        sent += 1
+    return sent
 
 
 def _handle(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -146,6 +147,44 @@ def test_replay_at_real_rate_sends_everything_in_order(tmp_path):
         assert wait_until(lambda: len(received) == 10, timeout_s=30)
         sub.undeclare()
     assert received == [p for _, p, _ in items] and result.sent == 10
+
+
+def test_a_replay_declares_its_devices_and_answers_backfill_as_it_goes(tmp_path):
+    """While a replay runs, its imu key carries the device's presence token and its backfill
+    queryable answers with the payloads replayed so far, byte for byte (one that does not decode
+    is replayed but never answered); both go when the replay ends."""
+    from common import backfill
+
+    items = [("magstep/dev/d1/imu", messages.encode(imu(i, 2)), 10**18 + i * 10_000_000)
+             for i in range(0, 100, 2)]  # fmt: skip
+    items.insert(5, ("magstep/dev/d1/imu", b"\x00raw\xff", 10**18 + 45_000_000))
+    path = write_recording(tmp_path, items)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    selector = f"{backfill.backfill_key('magstep/dev/d1/imu')}?{backfill.range_parameters(3, 6)}"
+    none = zenoh.ConsolidationMode.NONE
+    with (
+        zenoh.open(bus.make_config(listen=[endpoint], connect=[])) as asker,
+        zenoh.open(bus.make_config(listen=[], connect=[endpoint])) as source,
+    ):
+        asker.declare_subscriber("magstep/**", lambda s: None)
+        done = threading.Event()
+        thread = threading.Thread(
+            target=lambda: (replay.replay(source, path, rate=1.0), done.set())
+        )
+        thread.start()
+        try:
+            time.sleep(0.4)
+            present = [str(r.ok.key_expr) for r in asker.liveliness().get("magstep/**", timeout=2)
+                       if r.ok is not None]  # fmt: skip
+            replies = list(asker.get(selector, timeout=5, consolidation=none))
+        finally:
+            thread.join(30)
+        assert done.is_set()
+        after = list(asker.get(selector, timeout=1, consolidation=none))
+        gone = list(asker.liveliness().get("magstep/**", timeout=1))
+    assert present == ["magstep/dev/d1/imu"]
+    assert [r.ok.payload.to_bytes() for r in replies] == [items[1][1], items[2][1], items[3][1]]
+    assert not after and not [r for r in gone if r.ok is not None]
 
 
 def test_replay_of_a_truncated_file_sends_its_complete_chunks(tmp_path):

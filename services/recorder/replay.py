@@ -4,7 +4,9 @@ Messages are sent in file order (the order the recorder received them), each at
 ``start + (publish_time - first_publish_time) / rate``; ``rate`` None sends as fast as the bus takes
 them. Only bus payloads are replayed (channels with message encoding ``msgpack`` or ``raw``, byte
 for byte); derived channels (the Foxglove poses) are not. Publishers use congestion control BLOCK
-so that nothing is dropped on the way out.
+so that nothing is dropped on the way out. As acquisition does, a replayed counted stream
+(common.backfill) keeps its recent payloads behind its backfill queryable while the replay runs,
+and an imu stream declares its device's presence.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from common import bus
+from common import backfill, bus, messages
 from common.io import mcap_reader
 from services.recorder import schemas
 
@@ -120,6 +122,8 @@ def replay(
     reader, selected = bus_messages(path, key_matcher(key_expr))
     publishers: dict[str, zenoh.Publisher] = {}
     presence: list[zenoh.LivelinessToken] = []
+    rings: dict[str, backfill.CounterRing] = {}
+    queryables: list[zenoh.Queryable] = []
     per_key: dict[str, int] = {}
     first_publish: int | None = None
     start = time.monotonic()
@@ -143,14 +147,24 @@ def replay(
             token = bus.declare_presence(session, key)
             if token is not None:
                 presence.append(token)
+            if backfill.is_recoverable(key):
+                ring = rings[key] = backfill.CounterRing()
+                queryables.append(
+                    session.declare_queryable(
+                        backfill.backfill_key(key), lambda query, r=ring: _answer_backfill(query, r)
+                    )
+                )
             waited = _wait_matching(publisher, match_timeout_s, stopping)
             start += waited
             if waited >= match_timeout_s:
                 log.warning("no_subscriber key=%s after_s=%.1f; sending anyway", key, waited)
         publisher.put(message.data)
+        ring = rings.get(key)
+        if ring is not None:
+            _keep(ring, message.data)
         per_key[key] = per_key.get(key, 0) + 1
         sent += 1
-    for entity in [*presence, *publishers.values()]:
+    for entity in [*presence, *queryables, *publishers.values()]:
         entity.undeclare()
     result = reader.result
     if not result.complete and not stopping():
@@ -162,3 +176,18 @@ def replay(
         )
     log.info("replayed path=%s messages=%d keys=%d", path, sent, len(per_key))
     return ReplayResult(sent, per_key, result.complete, result.reason)
+
+
+def _keep(ring: backfill.CounterRing, payload: bytes) -> None:
+    """Keep a replayed payload by its counters (one that does not decode is only replayed)."""
+    try:
+        counters = getattr(messages.decode(payload), "counter", None)
+    except (messages.PayloadError, ValueError):
+        return
+    if counters is not None:
+        ring.add(counters, payload)
+
+
+def _answer_backfill(query: zenoh.Query, ring: backfill.CounterRing) -> None:
+    with query:
+        bus.reply_backfill(query, ring.between)

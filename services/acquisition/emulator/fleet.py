@@ -10,7 +10,7 @@ MTis on pseudo-terminals instead.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import msgpack
@@ -156,20 +156,22 @@ def _answer_backfill(query, fleet: FleetWalk, namespace: str, sent: np.ndarray, 
     """Answer ``{key}/backfill?from=A;to=B`` with the imu payloads already sent whose counters
     (the sample indices) meet [A, B], each as it was sent; an error reply for a bad range or a
     device not in the fleet."""
+    from common.bus import reply_backfill
+
     with query:
         stream_key = backfill.stream_of_backfill(str(query.key_expr)) or ""
         parsed = keys.parse_device_key(namespace, stream_key)
-        try:
-            if parsed is None or parsed[0] not in fleet.names:
-                raise ValueError(f"no such device in the fleet: {stream_key}")
-            first, last = backfill.parse_range(dict(query.parameters))
-        except ValueError as exc:
-            query.reply_err(str(exc).encode())
+        if parsed is None or parsed[0] not in fleet.names:
+            query.reply_err(f"no such device in the fleet: {stream_key}".encode())
             return
         device = fleet.names.index(parsed[0])
         times = sent[device]
-        first, last = max(first, 0), min(last, len(times) - 1)
-        for end in range(first // block * block + block - 1, last + block, block):
-            if end >= len(times) or not np.isfinite(times[end]):
-                break
-            query.reply(query.key_expr, fleet.imu_payload(device, end, float(times[end]), block))
+
+        def between(first: int, last: int) -> Iterator[bytes]:
+            first, last = max(first, 0), min(last, len(times) - 1)
+            for end in range(first // block * block + block - 1, last + block, block):
+                if end >= len(times) or not np.isfinite(times[end]):
+                    return
+                yield fleet.imu_payload(device, end, float(times[end]), block)
+
+        reply_backfill(query, between)
