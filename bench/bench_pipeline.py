@@ -118,13 +118,19 @@ def store_with_fits(path: Path, devices: int) -> None:
             store.add(name, fit, "bench")
 
 
+PUBLISHER_LINGER_S = 3.0
+
+
 def publisher_main(args: argparse.Namespace) -> int:
-    """The publisher process: the fleet in real time; writes the send times to --sent."""
+    """The publisher process: the fleet in real time; writes the send times to --sent. The
+    session stays open PUBLISHER_LINGER_S after the last put: a put returns once its message is
+    queued, and closing the session drops what an overloaded consumer has not taken yet."""
     fleet = FleetWalk(args.n, args.seconds + WARMUP_S + 1.0, args.rate)
     with zenoh.open(bus.make_config(connect=[args.endpoint])) as session:
         time.sleep(0.5)
         sent = publish_fleet(session, fleet, "magstep", block=args.block)
-    np.save(args.sent, sent)
+        np.save(args.sent, sent)
+        time.sleep(PUBLISHER_LINGER_S)
     return 0
 
 

@@ -20,6 +20,8 @@ from common import keys
 log = logging.getLogger("magstep.membership")
 
 QUERY_TIMEOUT_S = 1.0
+LOGGED_NAMES = 8
+"""A change is logged with the count and at most this many of the names that came or went."""
 
 
 class LiveTokens:
@@ -92,8 +94,15 @@ class LiveTokens:
         with self._lock:
             if names == self._names:
                 return
+            came, went = names - self._names, self._names - names
             self._names = set(names)
-        log.info("%s live=%s", self.what, ",".join(sorted(names)))
+        log.info(
+            "%s live=%d came=%s went=%s",
+            self.what,
+            len(names),
+            ",".join(sorted(came)[:LOGGED_NAMES]) + ("..." if len(came) > LOGGED_NAMES else ""),
+            ",".join(sorted(went)[:LOGGED_NAMES]) + ("..." if len(went) > LOGGED_NAMES else ""),
+        )
         self.on_change(set(names))
 
     def close(self) -> None:

@@ -386,6 +386,7 @@ class Standby:
         self.gained_at: float | None = None
         self.previous_owner: str | None = None
         self.asked_at: float | None = None
+        self.asked: tuple[int, int] | None = None
         self.backfill: list[bytes] | None = None
 
     def keep(self, blocks: list[messages.ImuBlock], now: float) -> None:
@@ -583,12 +584,15 @@ class NavigationService:
         self.service.count("backfilled_samples", backfilled)
         self.service.count("handover_replayed_samples", sum(len(block) for block in live))
         self.service.log.info(
-            "device=%s taken state_from=%s state_t=%s backfilled=%d live=%d",
+            "device=%s taken state_from=%s state_t=%s asked=%s backfilled=%d live=%d "
+            "first_live_counter=%s",
             dev,
             state.instance if state else None,
             f"{state.t_device:.3f}" if state else None,
+            standby.asked if standby else None,
             backfilled,
-            len(live),
+            sum(len(block) for block in live),
+            int(live[0].counter[0]) if live else None,
         )
         return live
 
@@ -623,6 +627,7 @@ class NavigationService:
                 return
             wanted = None
         standby.asked_at = time.monotonic()
+        standby.asked = wanted
         if wanted is None or self.service.session is None:
             standby.backfill = []
             return
