@@ -597,15 +597,17 @@ class SubscriberGroup:
                     continue
                 if sample is None:
                     continue
-                for _ in range(most):
-                    _handle(handler, on_error, sample)
-                    taken += 1
+                _handle(handler, on_error, sample)
+                taken += 1
+                for _ in range(most - 1):
                     try:
                         sample = channel.try_recv()
                     except Exception:
                         break
                     if sample is None:
                         break
+                    _handle(handler, on_error, sample)
+                    taken += 1
             if taken:
                 empty_rounds = 0
                 if self._flush is not None:

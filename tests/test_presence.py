@@ -115,6 +115,42 @@ def test_a_group_reads_only_the_keys_it_follows_on_one_thread_and_flushes_after_
         assert not group.add("t/d", seen.handler, zenoh.handlers.FifoChannel(4))
 
 
+def test_a_group_takes_a_backlog_in_rounds_of_at_most_max_batch_and_loses_none(router_endpoint):
+    """A channel holding more than ``max_batch`` samples is taken over several rounds, each
+    sample handled once and in order (the round used to take one sample more than it handled,
+    and drop it, whenever a backlog exceeded ``max_batch``)."""
+    seen = Seen()
+    rounds: list[int] = []
+    slow = threading.Event()
+
+    def handler(sample: zenoh.Sample) -> None:
+        if not slow.is_set():
+            slow.set()
+            time.sleep(0.3)  # the channel fills behind the first sample
+        seen.handler(sample)
+
+    def flush() -> None:
+        rounds.append(len(seen.payloads("t/backlog")))
+
+    with open_session(router_endpoint) as reader, open_session(router_endpoint) as writer:
+        group = bus.SubscriberGroup(reader, flush, name="batched", max_batch=3)
+        try:
+            group.add("t/backlog", handler, zenoh.handlers.FifoChannel(256), seen.on_error)
+            publisher = writer.declare_publisher(
+                "t/backlog", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            assert wait_until(lambda: publisher.matching_status.matching, 10)
+            for i in range(40):
+                publisher.put(str(i).encode())
+            assert wait_until(lambda: len(seen.payloads("t/backlog")) >= 40, 10)
+            time.sleep(0.1)
+        finally:
+            group.close()
+    assert seen.payloads("t/backlog") == [str(i).encode() for i in range(40)]
+    assert max(b - a for a, b in zip([0, *rounds], rounds, strict=False)) <= 3
+    assert len(rounds) >= 14
+
+
 def test_a_group_runs_prepare_before_each_round_on_its_own_thread(router_endpoint):
     """``prepare`` may add keys (as navigation does when it gains a device); an idle group
     runs it at once when woken."""
