@@ -388,21 +388,6 @@ class Service:
         self._subscribers.append(sub)
         return sub
 
-    def subscribe_polled(
-        self,
-        key_expr: str,
-        handler: Callable[[str, Any], None],
-        kind: str | None = None,
-        capacity: int = 4096,
-    ) -> bus.PolledSubscriber:
-        """Subscribe like ``subscribe``, but the samples wait (at most ``capacity``, the oldest
-        dropped beyond) until a thread of the caller takes them with ``drain()``."""
-        on_sample, on_error = self._sample_handlers(handler, kind, None)
-        channel = zenoh.handlers.RingChannel(capacity)
-        sub = bus.PolledSubscriber(self._require_session(), key_expr, on_sample, channel, on_error)
-        self._subscribers.append(sub)
-        return sub
-
     def subscriber_group(
         self,
         flush: Callable[[], None] | None = None,

@@ -398,6 +398,10 @@ class Standby:
         while kept and kept[0][0] < cutoff:
             kept.popleft()
 
+    def live_blocks(self) -> list[messages.ImuBlock]:
+        """The blocks kept, in device-time order of their first samples."""
+        return _in_time_order([block for _, block in self.blocks])
+
     def gained(self, now: float, previous_owner: str | None) -> None:
         """Given this instance at ``now`` by ``previous_owner`` (None: by no live instance)."""
         self.blocks.clear()
@@ -556,7 +560,7 @@ class NavigationService:
             return navigation, self.service.publisher(keys.pose(ns, dev))
 
         (navigation, _), new = self.devices.get(dev, make)
-        live = _in_time_order([block for _, block in standby.blocks] if standby else [])
+        live = standby.live_blocks() if standby else []
         if not new:
             return live
         self.service.count("devices")
@@ -604,7 +608,7 @@ class NavigationService:
         samples came to tell the rate."""
         times: list[float] = []
         counters: list[int] = []
-        for block in _in_time_order([block for _, block in standby.blocks]):
+        for block in standby.live_blocks():
             times.extend(block.t_device.tolist())
             counters.extend(block.counter.tolist())
         if len(times) < 2 or times[-1] <= times[0] or counters[-1] <= counters[0]:
