@@ -39,7 +39,7 @@ def blocks(t: np.ndarray, acc: np.ndarray, gyr: np.ndarray):
 
 
 def run_device(t, acc, gyr) -> float:
-    device = DeviceNavigation("d", NavParams(mag=True), 100.0, 2.0)
+    device = DeviceNavigation.alone("d", NavParams(mag=True), 100.0, 2.0)
     prepared = list(blocks(t, acc, gyr))
     start = time.process_time()
     for imu, mag in prepared:
@@ -47,7 +47,7 @@ def run_device(t, acc, gyr) -> float:
             device.add_mag(mag)
         row = device.add_imu(imu)
         if row is not None:
-            device.pose_payload(row)
+            device.pose_payload(row[0])
     return (time.process_time() - start) / len(t) * 1e6
 
 

@@ -46,7 +46,7 @@ def navigation_status(session: zenoh.Session, names=("nav-a", "nav-b")) -> dict[
 
 def reference_track(fleet: FleetWalk, device: int, count: int) -> dict[float, np.ndarray]:
     """The causal pose positions one filter that never stops gives each sample (mag first)."""
-    navigation = DeviceNavigation("ref", NavParams(), max_rate_hz=1e9, restart_gap_s=2.0)
+    navigation = DeviceNavigation.alone("ref", NavParams(), max_rate_hz=1e9, restart_gap_s=2.0)
     data = fleet.data[device]
     track = {}
     for index in range(count):

@@ -42,7 +42,7 @@ def block_of(data, start: int, stop: int) -> messages.ImuBlock:
 
 
 def test_causal_pose_is_the_newest_sample_and_close_to_the_filtered_track(walk):
-    device = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     refined = navigate(walk.t, walk.acc, walk.gyr)
     errors = []
     for k in range(len(walk.t)):
@@ -56,14 +56,14 @@ def test_causal_pose_is_the_newest_sample_and_close_to_the_filtered_track(walk):
 
 
 def test_rate_limit_publishes_one_pose_per_interval():
-    device = DeviceNavigation("d", NavParams(), max_rate_hz=25.0, restart_gap_s=2.0)
+    device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=25.0, restart_gap_s=2.0)
     poses = [device.add_imu(imu_block(k, 1)) for k in range(200)]
     published = [p for p in poses if p is not None]
     assert 45 <= len(published) <= 52
 
 
 def test_mag_pairs_with_the_sample_at_or_after_its_counter_and_never_holds_one_back():
-    device = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     device.add_mag(mag_block([0]))
     assert device.add_imu(imu_block(0, 1)) is not None
     assert device.paired == 1 and not device.mags
@@ -80,7 +80,7 @@ def test_mag_pairs_with_the_sample_at_or_after_its_counter_and_never_holds_one_b
 
 
 def test_a_gap_inside_one_block_restarts_the_filter_and_keeps_every_sample():
-    device = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     first, second = imu_block(0, 200), imu_block(200, 200, t0=10.0)
     row = device.add_imu(messages.concatenate([first, second]))
     assert device.restarts == 1
@@ -91,7 +91,7 @@ def test_a_gap_inside_one_block_restarts_the_filter_and_keeps_every_sample():
 
 
 def test_state_message_round_trips_and_another_filter_carries_on_exactly(walk):
-    whole = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    whole = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     half = len(walk.t) // 2
     whole.add_imu(block_of(walk, 0, half))
     state = whole.state_message("nav-a")
@@ -100,7 +100,7 @@ def test_state_message_round_trips_and_another_filter_carries_on_exactly(walk):
     assert wire.instance == "nav-a" and wire.covariance.shape == (15, 15)
     later = block_of(walk, half, len(walk.t))
     later = messages.take(later, later.t_device > wire.t_device)
-    taken = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    taken = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     taken.restore(wire)
     end_taken = taken.add_imu(later)
     rest = block_of(walk, half, len(walk.t))
@@ -113,7 +113,7 @@ def test_state_message_round_trips_and_another_filter_carries_on_exactly(walk):
 
 
 def test_nav_state_refuses_a_malformed_payload():
-    device = DeviceNavigation("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     device.add_imu(imu_block(0, 300))
     state = device.state_message("nav-a")
     raw = messages.encode(state)

@@ -20,6 +20,7 @@ from test_ins import walk_like
 from common import bus, messages
 from common.ins import kernel as K
 from common.ins.filter import Navigator, NavParams
+from services.navigation.service import DeviceNavigation
 
 pytestmark = pytest.mark.e2e
 
@@ -247,13 +248,19 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
     assert np.linalg.norm(merged.position[-1, :2] - truth.position[-1, :2]) < 0.5
 
 
-def test_blocks_taken_at_once_are_navigated_together_with_one_pose(router_endpoint):
-    """Samples the imu subscription took off its channel in one batch run through the filter
-    joined into blocks of one pose interval (10 ms: four samples at 400 Hz), each with its pose
-    (of its newest sample), as many poses as sample by sample; the filter ends where one fed
-    sample by sample ends."""
+def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(router_endpoint):
+    """Samples the imu subscription took off its channel in one batch (16 per device) run
+    through the filters in one bank step, with the same poses (one per 10 ms pose interval,
+    and one at each stance onset) as one device filter given the payloads one by one; the
+    filter ends where a Navigator fed the same samples ends."""
     t, acc, gyr = walk_like(4, 400.0)
     poses = Poses()
+    one_by_one = DeviceNavigation.alone("r", NavParams())
+    expected = []
+    for i in range(len(t) - len(t) % 16):
+        rows, _ = one_by_one.run(t[i : i + 1], acc[i : i + 1], gyr[i : i + 1], np.array([i]))
+        expected.extend(rows)
+    assert len(expected) > len(t) // 4
     with ready_navigation(router_endpoint) as service:
         session = service.service.session
         session.declare_subscriber("magstep/dev/*/pose", poses.on_sample)
@@ -270,11 +277,16 @@ def test_blocks_taken_at_once_are_navigated_together_with_one_pose(router_endpoi
         counters = service.service.counters()
         batches = len(t) // batch
         assert counters["imu_samples"] == 2 * batches * batch
-        assert counters["poses"] == 2 * batches * batch // 4
-        assert wait_until(lambda: len(poses.blocks) == 2 * batches * batch // 4, 10), len(
-            poses.blocks
-        )
+        assert counters["poses"] == 2 * len(expected)
+        assert wait_until(lambda: len(poses.blocks) == 2 * len(expected), 10), len(poses.blocks)
         assert {len(p) for p in poses.blocks} == {1}
+        foot1 = [p for p in poses.blocks if p.device == "foot1"]
+        np.testing.assert_array_equal(
+            [p.t_device[0] for p in foot1], [r[K.OUT.t] for r in expected]
+        )
+        np.testing.assert_allclose(
+            [p.position[0] for p in foot1], [K.OUT.get(r, "position") for r in expected], atol=1e-9
+        )
         last = service.devices.find("foot1")[0].navigator.snapshot()
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
 
@@ -350,16 +362,3 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
         assert counters["imu_samples"] == 2 * n
         assert counters["rejected"] == n
         assert sorted(name for name, _ in service.devices.items()) == ["foot1", "foot2"]
-
-
-def test_row_runs_split_at_missing_rows_clock_jumps_and_the_pose_span():
-    from services.navigation.service import _row_runs
-
-    t = np.array([0.0, 0.0025, 0.005, 0.0075, 0.01, 0.0125, 5.0, 5.0025, 0.0, 0.0])
-    assert _row_runs([4], t, 2.0, 1.0) == [(4, 5)]
-    # row 2 was refused: rows 1 and 3 are not joined
-    assert _row_runs([0, 1, 3, 4], t, 2.0, 1.0) == [(0, 2), (3, 5)]
-    # a device-clock jump over the restart gap starts a run of its own
-    assert _row_runs([4, 5, 6, 7], t, 2.0, 10.0) == [(4, 6), (6, 8)]
-    # runs span less than the pose interval of device time
-    assert _row_runs([0, 1, 2, 3, 4, 5], t, 2.0, 0.006) == [(0, 3), (3, 6)]

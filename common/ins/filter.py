@@ -255,17 +255,27 @@ class Navigator:
     empty); finish() completes the samples still waiting for their detector window.
     """
 
-    def __init__(self, params: NavParams | None = None) -> None:
+    def __init__(
+        self,
+        params: NavParams | None = None,
+        state: tuple[np.ndarray, ...] | None = None,
+    ) -> None:
+        """A filter reset to start an alignment, or (``state``) the one whose kernel arrays
+        (float and integer state, covariance, work matrices, ring) are given, as they are."""
         self.params = params or NavParams()
         self._prm = self.params.to_array()
-        self._sf = np.zeros(K.N_FSTATE)
-        self._si = np.zeros(K.N_ISTATE, dtype=np.int64)
-        self._P = np.zeros((15, 15))
-        self._M = np.zeros((K.N_WORK, 15, 15))
-        self._ring = np.zeros((RING_LENGTH, K.N_RING))
+        if state is None:
+            state = (
+                np.zeros(K.N_FSTATE),
+                np.zeros(K.N_ISTATE, dtype=np.int64),
+                np.zeros((15, 15)),
+                np.zeros((K.N_WORK, 15, 15)),
+                np.zeros((RING_LENGTH, K.N_RING)),
+            )
+            K.reset(self._prm, state[0], state[1], state[2])
+        self._sf, self._si, self._P, self._M, self._ring = state
         self._out1 = np.zeros((1 + RING_LENGTH, K.N_OUT))
         self._nan3 = np.full((1, 3), np.nan)
-        K.reset(self._prm, self._sf, self._si, self._P)
 
     def reset(self) -> None:
         """Forget everything: the next sample starts a new alignment at a new origin."""

@@ -788,6 +788,85 @@ def _drain(prm, sf, si, P, M, ring, W, out, rows, final):
 
 
 @njit(cache=True, error_model="numpy")
+def push_sample(
+    prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array,
+    t: Array, acc: Array, gyr: Array, k: int, mag: Array, m: int, out: Array, rows: int,
+) -> int:  # fmt: skip
+    """Consume sample k of t (n,), acc (n,3) m/s², gyr (n,3) rad/s with magnetometer row m of
+    mag (NaN: none), writing the rows it completes into ``out`` from row ``rows`` on; returns
+    the rows written so far (``process`` for one sample)."""
+    W = ring.shape[0]
+    si[ISTATE.received] += 1
+    tk = t[k]
+    finite = math.isfinite(tk)
+    for i in range(3):
+        finite = finite and math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])
+    if not finite:
+        si[ISTATE.non_finite] += 1
+        return rows
+    last_t = sf[FSTATE.last_t]
+    if si[ISTATE.pushed] > 0:
+        if tk < last_t:
+            si[ISTATE.backwards_time] += 1
+            return rows
+        if tk == last_t:
+            same = True
+            for i in range(3):
+                same = same and acc[k, i] == sf[FSTATE.last_raw + i]
+                same = same and gyr[k, i] == sf[FSTATE.last_raw + 3 + i]
+            if same:
+                si[ISTATE.duplicates] += 1
+                return rows
+            si[ISTATE.repeated_time] += 1
+        else:
+            dt = tk - last_t
+            nominal = sf[FSTATE.nominal_dt]
+            if nominal <= 0.0:
+                sf[FSTATE.nominal_dt] = dt
+            elif dt > prm[PARAM.gap_factor] * nominal:
+                si[ISTATE.gaps] += 1
+                si[ISTATE.lost_samples] += int(round(dt / nominal)) - 1
+                if dt > prm[PARAM.max_dt_s]:
+                    si[ISTATE.long_gaps] += 1
+            else:
+                sf[FSTATE.nominal_dt] = 0.99 * nominal + 0.01 * dt
+            if si[ISTATE.n_first_dt] < N_FIRST_DT:
+                sf[FSTATE.first_dt + si[ISTATE.n_first_dt]] = dt
+                si[ISTATE.n_first_dt] += 1
+                if si[ISTATE.n_first_dt] == N_FIRST_DT:
+                    median = np.median(sf[FSTATE.first_dt : FSTATE.first_dt + N_FIRST_DT])
+                    sf[FSTATE.nominal_dt] = median
+                    if si[ISTATE.look_ahead] < 0:
+                        set_stance_hold(prm, si, median)
+                    if si[ISTATE.half_window] < 0:
+                        h = int(round(0.5 * prm[PARAM.window_s] / median))
+                        si[ISTATE.half_window] = max(0, min(h, int(prm[PARAM.max_half_window])))
+    sf[FSTATE.last_t] = tk
+    for i in range(3):
+        sf[FSTATE.last_raw + i] = acc[k, i]
+        sf[FSTATE.last_raw + 3 + i] = gyr[k, i]
+    sf[FSTATE.last_raw_t] = tk
+    r = si[ISTATE.pushed] % W
+    ring[r, RING.t] = tk
+    ok = True
+    for i in range(3):
+        ring[r, RING.acc + i] = acc[k, i]
+        ring[r, RING.gyr + i] = gyr[k, i]
+        ring[r, RING.mag + i] = mag[m, i]
+        ok = ok and math.isfinite(mag[m, i])
+    ring[r, RING.mag_ok] = 1.0 if ok else 0.0
+    if not ok:
+        si[ISTATE.mag_invalid] += 1
+    si[ISTATE.pushed] += 1
+    waiting = si[ISTATE.pushed] - si[ISTATE.processed] > int(prm[PARAM.max_half_window])
+    if waiting and si[ISTATE.half_window] < 0:
+        si[ISTATE.half_window] = int(prm[PARAM.max_half_window]) // 2
+    if waiting and si[ISTATE.look_ahead] < 0:
+        set_stance_hold(prm, si, sf[FSTATE.nominal_dt])
+    return _drain(prm, sf, si, P, M, ring, W, out, rows, False)
+
+
+@njit(cache=True, error_model="numpy")
 def process(
     prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array,
     t: Array, acc: Array, gyr: Array, mag: Array, out: Array,
@@ -798,78 +877,9 @@ def process(
     look-ahead) and returns the number of rows written; out must have at least n + W rows (W the
     ring's length, at least 2 max_half_window + MAX_LOOK_AHEAD + 1).
     """
-    W = ring.shape[0]
     rows = 0
-    n = t.shape[0]
-    for k in range(n):
-        si[ISTATE.received] += 1
-        tk = t[k]
-        finite = math.isfinite(tk)
-        for i in range(3):
-            finite = finite and math.isfinite(acc[k, i]) and math.isfinite(gyr[k, i])
-        if not finite:
-            si[ISTATE.non_finite] += 1
-            continue
-        last_t = sf[FSTATE.last_t]
-        if si[ISTATE.pushed] > 0:
-            if tk < last_t:
-                si[ISTATE.backwards_time] += 1
-                continue
-            if tk == last_t:
-                same = True
-                for i in range(3):
-                    same = same and acc[k, i] == sf[FSTATE.last_raw + i]
-                    same = same and gyr[k, i] == sf[FSTATE.last_raw + 3 + i]
-                if same:
-                    si[ISTATE.duplicates] += 1
-                    continue
-                si[ISTATE.repeated_time] += 1
-            else:
-                dt = tk - last_t
-                nominal = sf[FSTATE.nominal_dt]
-                if nominal <= 0.0:
-                    sf[FSTATE.nominal_dt] = dt
-                elif dt > prm[PARAM.gap_factor] * nominal:
-                    si[ISTATE.gaps] += 1
-                    si[ISTATE.lost_samples] += int(round(dt / nominal)) - 1
-                    if dt > prm[PARAM.max_dt_s]:
-                        si[ISTATE.long_gaps] += 1
-                else:
-                    sf[FSTATE.nominal_dt] = 0.99 * nominal + 0.01 * dt
-                if si[ISTATE.n_first_dt] < N_FIRST_DT:
-                    sf[FSTATE.first_dt + si[ISTATE.n_first_dt]] = dt
-                    si[ISTATE.n_first_dt] += 1
-                    if si[ISTATE.n_first_dt] == N_FIRST_DT:
-                        median = np.median(sf[FSTATE.first_dt : FSTATE.first_dt + N_FIRST_DT])
-                        sf[FSTATE.nominal_dt] = median
-                        if si[ISTATE.look_ahead] < 0:
-                            set_stance_hold(prm, si, median)
-                        if si[ISTATE.half_window] < 0:
-                            h = int(round(0.5 * prm[PARAM.window_s] / median))
-                            si[ISTATE.half_window] = max(0, min(h, int(prm[PARAM.max_half_window])))
-        sf[FSTATE.last_t] = tk
-        for i in range(3):
-            sf[FSTATE.last_raw + i] = acc[k, i]
-            sf[FSTATE.last_raw + 3 + i] = gyr[k, i]
-        sf[FSTATE.last_raw_t] = tk
-        r = si[ISTATE.pushed] % W
-        ring[r, RING.t] = tk
-        ok = True
-        for i in range(3):
-            ring[r, RING.acc + i] = acc[k, i]
-            ring[r, RING.gyr + i] = gyr[k, i]
-            ring[r, RING.mag + i] = mag[k, i]
-            ok = ok and math.isfinite(mag[k, i])
-        ring[r, RING.mag_ok] = 1.0 if ok else 0.0
-        if not ok:
-            si[ISTATE.mag_invalid] += 1
-        si[ISTATE.pushed] += 1
-        waiting = si[ISTATE.pushed] - si[ISTATE.processed] > int(prm[PARAM.max_half_window])
-        if waiting and si[ISTATE.half_window] < 0:
-            si[ISTATE.half_window] = int(prm[PARAM.max_half_window]) // 2
-        if waiting and si[ISTATE.look_ahead] < 0:
-            set_stance_hold(prm, si, sf[FSTATE.nominal_dt])
-        rows = _drain(prm, sf, si, P, M, ring, W, out, rows, False)
+    for k in range(t.shape[0]):
+        rows = push_sample(prm, sf, si, P, M, ring, t, acc, gyr, k, mag, k, out, rows)
     return rows
 
 

@@ -21,8 +21,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from common import bulk_decode
 from common.ins import kernel
+from common.ins.bank import FilterBank
 from common.ins.filter import Navigator, NavParams
 
 COMPILE_NOTICE = (
@@ -30,7 +33,7 @@ COMPILE_NOTICE = (
 )
 
 
-JIT_MODULES = ("kernel", "causal", "strapdown")
+JIT_MODULES = ("kernel", "causal", "strapdown", "bank")
 """The modules of common/ins whose functions numba caches, compiled as one unit."""
 FINGERPRINT_FILE = "magstep-kernel.sources"
 
@@ -93,6 +96,17 @@ def warm_up(notify: Callable[[str], None] | None = None) -> float:
         navigator.push_rows(0.0, [0.0, 0.0, 9.8], [0.0, 0.0, 0.0])
         navigator.predict_row()
         navigator.finish_rows()
+    bank = FilterBank(NavParams(mag=True), 1, max_rate_hz=100.0, restart_gap_s=2.0,
+                      state_period_s=0.5, pair_counts=8)  # fmt: skip
+    slot = np.array([bank.take_slot()])
+    bank.add_fields(slot, np.zeros(1, dtype=np.int64), np.zeros((1, 3)))
+    samples = (
+        np.zeros(1),
+        np.array([[0.0, 0.0, 9.8]]),
+        np.zeros((1, 3)),
+        np.zeros(1, dtype=np.int64),
+    )
+    bank.step(slot, *samples)
     for kind in bulk_decode.KINDS:
         bulk_decode.decode_columns([], kind)
     return time.monotonic() - started

@@ -39,7 +39,7 @@ import zenoh
 
 from common import backfill, bulk_decode, bus, keys, messages, placement
 from common.bus import BusSettings, SubscriberGroup
-from common.ins import kernel as K
+from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT, SLOT_INT, FilterBank
 from common.ins.filter import Navigator, NavParams
 from common.ins.pose_row import PoseEncoder
 from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
@@ -52,7 +52,6 @@ MAX_POSE_RATE_HZ = 100.0
 RESTART_GAP_S = 2.0
 MAG_PAIR_COUNTS = 8
 MAG_ACTIVE_S = 2.0
-MAG_MEMORY = 64
 READY_BUFFER_SAMPLES = 120_000
 STATE_PERIOD_S = 0.5
 HANDOVER_BUFFER_S = 4.0
@@ -68,160 +67,118 @@ OWNER_CACHE_PER_DEVICE = 4
 flood of made-up device names cannot grow the cache."""
 
 
-class DeviceNavigation:
-    """The filter of one device, its magnetometer pairing and its pose rate limit."""
+def filter_bank(
+    params: NavParams,
+    capacity: int,
+    max_rate_hz: float = MAX_POSE_RATE_HZ,
+    restart_gap_s: float = RESTART_GAP_S,
+) -> FilterBank:
+    """The filters of up to ``capacity`` devices, magnetometer-aided, with this service's pose
+    rate, restart gap, state period and pairing window (common.ins.bank)."""
+    return FilterBank(
+        params.with_(mag=True),
+        capacity,
+        max_rate_hz=max_rate_hz,
+        restart_gap_s=restart_gap_s,
+        state_period_s=STATE_PERIOD_S,
+        pair_counts=MAG_PAIR_COUNTS,
+    )
 
-    def __init__(
-        self, device: str, params: NavParams, max_rate_hz: float, restart_gap_s: float
-    ) -> None:
+
+class DeviceNavigation:
+    """The filter of one device in a slot of a FilterBank (its magnetometer pairing, pose rate
+    limit and restarts: common.ins.bank), with its pose encoder and its fields' arrival."""
+
+    def __init__(self, device: str, bank: FilterBank) -> None:
         self.device = device
-        self.params = params
-        self.navigator = Navigator(params.with_(mag=True))
-        self.min_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
-        self.restart_gap_s = restart_gap_s
-        self.mags: deque[tuple[int, np.ndarray]] = deque(maxlen=MAG_MEMORY)
+        self.bank = bank
+        self.slot = bank.take_slot()
+        self.navigator = bank.navigator(self.slot)
         self.last_mag_host = -np.inf
-        self.last_published_t = -np.inf
-        self.posed_until = -np.inf
-        self.last_state_t = -np.inf
-        self.last_t = -np.inf
-        self.restarts = 0
-        self.paired = 0
-        self._heading_update = False
-        self._stance = False
-        self._onset = False
-        self._mag1 = np.full((1, 3), np.nan)
         self.pose_encoder = PoseEncoder(device)
-        self.lock = threading.Lock()
+
+    @classmethod
+    def alone(
+        cls,
+        device: str,
+        params: NavParams,
+        max_rate_hz: float = MAX_POSE_RATE_HZ,
+        restart_gap_s: float = RESTART_GAP_S,
+    ) -> DeviceNavigation:
+        """A device with a bank of its own."""
+        return cls(device, filter_bank(params, 1, max_rate_hz, restart_gap_s))
+
+    def release(self) -> None:
+        """Give the slot back to the bank."""
+        self.bank.release_slot(self.slot)
 
     @property
-    def mag_aided(self) -> bool:
-        """Whether mag/corrected came for this device within the last MAG_ACTIVE_S (host clock)."""
-        return time.monotonic() - self.last_mag_host < MAG_ACTIVE_S
+    def paired(self) -> int:
+        """Samples given a corrected field."""
+        return int(self.bank.XI[self.slot, SLOT_INT.paired])
+
+    @property
+    def restarts(self) -> int:
+        return int(self.bank.XI[self.slot, SLOT_INT.restarts])
+
+    @property
+    def mags(self) -> list[tuple[int, np.ndarray]]:
+        """The corrected fields waiting for their imu sample, oldest first: (counter, field)."""
+        return self.bank.waiting_fields(self.slot)
+
+    def mag_aided(self, now: float | None = None) -> bool:
+        """Whether mag/corrected came for this device within the last MAG_ACTIVE_S (host clock,
+        ``now`` from time.monotonic)."""
+        return (time.monotonic() if now is None else now) - self.last_mag_host < MAG_ACTIVE_S
 
     def add_mag(self, block: messages.MagBlock) -> None:
         """Keep the corrected field of each sample with its packet counter (the newest
-        MAG_MEMORY), for the imu sample of that counter or the first one after it."""
-        with self.lock:
-            self.last_mag_host = time.monotonic()
-            for counter, field in zip(block.counter.tolist(), block.magnetic_field, strict=True):
-                self.mags.append((counter, field))
+        FIELD_MEMORY), for the imu sample of that counter or the first one after it."""
+        self.last_mag_host = time.monotonic()
+        n = len(block)
+        self.bank.add_fields(
+            np.full(n, self.slot, dtype=np.int64),
+            np.ascontiguousarray(block.counter, dtype=np.int64),
+            np.ascontiguousarray(block.magnetic_field, dtype=np.float64),
+        )
 
-    def _pair(self, counter: np.ndarray) -> np.ndarray:
-        """The field for each imu sample: the newest kept field whose counter lies within
-        MAG_PAIR_COUNTS at or before the sample's (each field used once), else NaN."""
-        n = len(counter)
-        mag = self._mag1 if n == 1 else np.full((n, 3), np.nan)
-        mag[:] = np.nan
-        mags = self.mags
-        if not mags:
-            return mag
-        for k, c in enumerate(counter.tolist()):
-            field = None
-            while mags and mags[0][0] <= c:
-                m_counter, m_field = mags.popleft()
-                if c - m_counter <= MAG_PAIR_COUNTS:
-                    field = m_field
-            if field is not None:
-                mag[k] = field
-                self.paired += 1
-            if not mags:
-                break
-        return mag
+    def add_imu(self, block: messages.ImuBlock, poses: bool = True) -> np.ndarray | None:
+        """``run`` of a block's columns; the causal pose row due (1, N_OUT), else None."""
+        rows, _ = self.run(block.t_device, block.acc, block.gyr, block.counter, poses)
+        return rows if len(rows) else None
 
-    def add_imu(self, block: messages.ImuBlock) -> np.ndarray | None:
-        """``add_samples`` of a block's columns."""
-        return self.add_samples(block.t_device, block.acc, block.gyr, block.counter)
-
-    def add_samples(
-        self, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
-    ) -> np.ndarray | None:
-        """Run samples through the filter (device time t (n,) s, acc (n, 3) m/s², gyr (n, 3)
-        rad/s, float64 and C-contiguous; packet counters (n,)); the causal pose row of the
-        newest sample when one is due (rate limit, stance onset or heading update), else None.
-
-        A device-time gap over restart_gap_s (or a step back over 1 s) restarts the filter at the
-        sample after it.
-        """
-        with self.lock:
-            last = self.last_t
-            n = len(t)
-            if n == 1:
-                step = t.item() - last
-                breaks = (
-                    [0] if last != -math.inf and (step > self.restart_gap_s or step < -1.0) else []
-                )
-            else:
-                previous = np.concatenate(([last], t[:-1]))
-                step = t - previous
-                breaks = np.flatnonzero(
-                    np.isfinite(previous) & ((step > self.restart_gap_s) | (step < -1.0))
-                ).tolist()
-            start = 0
-            for cut in (*breaks, n):
-                if cut > start:
-                    self._push(t, acc, gyr, counter, start, cut)
-                if cut < n:
-                    self.navigator.finish_rows()
-                    self.navigator.reset()
-                    self.restarts += 1
-                    self.last_published_t = self.last_state_t = -np.inf
-                    start = cut
-            self.last_t = float(t[-1])
-            if self.last_t <= self.posed_until:
-                return None
-            due = self.last_t - self.last_published_t >= self.min_interval_s - 1e-9
-            if not (due or self._onset or self._heading_update):
-                return None
-            row = self.navigator.predict_row()
-            if not len(row):
-                return None
-            row[0, K.OUT.heading_update] = float(self._heading_update)
-            self._heading_update = self._onset = False
-            self.last_published_t = self.last_t
-            return row
-
-    def _push(
+    def run(
         self,
         t: np.ndarray,
         acc: np.ndarray,
         gyr: np.ndarray,
         counter: np.ndarray,
-        start: int,
-        stop: int,
-    ) -> None:
-        if start or stop != len(t):
-            t, acc, gyr, counter = (
-                np.ascontiguousarray(column[start:stop]) for column in (t, acc, gyr, counter)
-            )
-        out = self.navigator.push_columns(t, acc, gyr, self._pair(counter))
-        if len(out) == 1:
-            stance = out[0, K.OUT.stance] > 0.5
-            self._onset = self._onset or (stance and not self._stance)
-            self._stance = bool(stance)
-            self._heading_update = self._heading_update or out[0, K.OUT.heading_update] > 0.5
-        elif len(out):
-            stance = out[:, K.OUT.stance] > 0.5
-            previous = np.concatenate(([self._stance], stance[:-1]))
-            self._onset = self._onset or bool(np.any(stance & ~previous))
-            self._stance = bool(stance[-1])
-            self._heading_update = self._heading_update or bool(
-                np.any(out[:, K.OUT.heading_update] > 0.5)
-            )
-
-    def state_due(self) -> bool:
-        """Whether STATE_PERIOD_S of device time passed since the last state was taken."""
-        return self.navigator.last_time - self.last_state_t >= STATE_PERIOD_S
+        poses: bool = True,
+    ) -> tuple[np.ndarray, int]:
+        """Run the samples of one message (device time t (n,) s, acc (n, 3) m/s², gyr (n, 3)
+        rad/s, packet counters (n,)) through the filter; the causal pose row due after them
+        (at most one; none unless ``poses``) and the number of restarts."""
+        rows, _, restarts = self.bank.step(
+            np.full(len(t), self.slot, dtype=np.int64),
+            np.ascontiguousarray(t, dtype=np.float64),
+            np.ascontiguousarray(acc, dtype=np.float64),
+            np.ascontiguousarray(gyr, dtype=np.float64),
+            np.ascontiguousarray(counter, dtype=np.int64),
+            poses,
+            block=True,
+        )
+        return rows, restarts
 
     def state_message(self, instance: str, given_to: str | None = None) -> messages.NavState | None:
         """The filter state at its last completed sample (the final one, when ``given_to`` names
         the instance the device goes to), None before it is aligned."""
-        with self.lock:
+        with self.bank.lock:
             snapshot = self.navigator.snapshot()
             if snapshot is None:
                 return None
-            self.last_state_t = self.navigator.last_time
-            posed = self.last_published_t
+            x = self.bank.X[self.slot]
+            x[SLOT.state_t] = self.navigator.last_time
+            posed = float(x[SLOT.published_t])
         return messages.NavState(
             device=self.device,
             instance=instance,
@@ -233,23 +190,26 @@ class DeviceNavigation:
     def restore(self, state: messages.NavState) -> None:
         """Carry on from another instance's state (the samples after it come next); no pose is
         published up to the newest one that instance published (``last_pose_t``)."""
-        with self.lock:
+        with self.bank.lock:
             fields = {name: getattr(state, name) for name in _SNAPSHOT_FIELDS}
             self.navigator.restore(fields)
-            self.last_t = state.t_device
-            self.last_state_t = state.t_device
+            x = self.bank.X[self.slot]
+            x[SLOT.last_t] = x[SLOT.state_t] = state.t_device
             if state.last_pose_t is not None:
-                self.posed_until = self.last_published_t = state.last_pose_t
+                x[SLOT.posed_until] = x[SLOT.published_t] = state.last_pose_t
 
-    def pose_payload(self, row: np.ndarray) -> bytes:
-        """The pose payload of one kernel output row (1, N_OUT), stamped now."""
-        return self.pose_encoder.encode(row[0], time.time(), self.mag_aided)
+    def pose_payload(self, row: np.ndarray, t_host: float | None = None) -> bytes:
+        """The pose payload of one kernel output row (N_OUT,), stamped ``t_host`` (s, Unix;
+        now when None)."""
+        return self.pose_encoder.encode(
+            row, time.time() if t_host is None else t_host, self.mag_aided()
+        )
 
     def details(self) -> dict:
         """Status of this device's filter: mag aiding, restarts, alignment, counters, info."""
-        with self.lock:
+        with self.bank.lock:
             return {
-                "mag_aided": self.mag_aided,
+                "mag_aided": self.mag_aided(),
                 "mag_paired": self.paired,
                 "restarts": self.restarts,
                 "aligned": self.navigator.aligned,
@@ -268,79 +228,6 @@ _SNAPSHOT_FIELDS = tuple(
 ImuItem = messages.ImuBlock | int
 """What waits to be navigated: a decoded block, or the row of one sample in the flush's bulk
 decode (common.bulk_decode)."""
-
-
-def _groups(times: list[tuple[float, float]], restart_gap_s: float, span_s: float) -> list[range]:
-    """Consecutive items (first and last device time of each) in groups spanning less than
-    ``span_s`` of device time, never across a device-clock jump (a step back over 1 s or
-    forward over ``restart_gap_s``)."""
-    groups: list[range] = []
-    start = 0
-    for i in range(1, len(times)):
-        step = times[i][0] - times[i - 1][1]
-        span = times[i][1] - times[start][0]
-        if not (-1.0 <= step <= restart_gap_s and span < span_s - 1e-9):
-            groups.append(range(start, i))
-            start = i
-    groups.append(range(start, len(times)))
-    return groups
-
-
-def _merged(
-    items: list[ImuItem], columns: bulk_decode.Columns | None, restart_gap_s: float, span_s: float
-) -> list[tuple[messages.ImuBlock, int]]:
-    """Consecutive imu blocks and samples (rows of ``columns``, a device's rows following one
-    another) of one device joined into blocks spanning less than ``span_s`` of device time (the
-    pose interval: a pose is due once per joined block, as often as when the samples come one
-    by one), each with the number of payloads in it. Items on either side of a device-clock
-    jump (a restart) are not joined, nor items whose optional columns differ (a device that
-    changed its output configuration)."""
-    t = columns.column("t_device").tolist() if columns is not None else []
-    times = [
-        (t[item], t[item])
-        if type(item) is int
-        else (float(item.t_device[0]), float(item.t_device[-1]))
-        for item in items
-    ]
-
-    def block(item: ImuItem) -> messages.ImuBlock:
-        return columns.block(item, item + 1) if type(item) is int else item
-
-    out: list[tuple[messages.ImuBlock, int]] = []
-    for group in _groups(times, restart_gap_s, span_s):
-        first, last = items[group[0]], items[group[-1]]
-        try:
-            if type(first) is int and type(last) is int and last - first == len(group) - 1:
-                out.append((columns.block(first, last + 1), len(group)))
-            elif len(group) == 1:
-                out.append((block(first), 1))
-            else:
-                joined = messages.concatenate([block(items[i]) for i in group])
-                out.append((joined, len(group)))
-        except (TypeError, ValueError):
-            out.extend((block(items[i]), 1) for i in group)
-    return out
-
-
-def _row_runs(
-    rows: list[int], t: np.ndarray, restart_gap_s: float, span_s: float
-) -> list[tuple[int, int]]:
-    """A device's rows of a bulk decode (ascending) as runs ``start``..``stop - 1`` of
-    consecutive rows, grouped as ``_groups`` groups samples (device time ``t`` per row)."""
-    if len(rows) == 1:
-        return [(rows[0], rows[0] + 1)]
-    times = t[rows].tolist()
-    runs: list[tuple[int, int]] = []
-    for group in _groups([(x, x) for x in times], restart_gap_s, span_s):
-        start = previous = rows[group[0]]
-        for i in group[1:]:
-            row = rows[i]
-            if row != previous + 1:
-                runs.append((start, previous + 1))
-                start = row
-            previous = row
-        runs.append((start, previous + 1))
-    return runs
 
 
 def _imu_blocks(
@@ -458,7 +345,8 @@ class NavigationService:
         self._group: SubscriberGroup | None = None
         self._presence: PresentDevices | None = None
         self._reconcile_due = False
-        self._pose_interval_s = 1.0 / max_rate_hz if max_rate_hz > 0 else 0.0
+        self.bank = filter_bank(params, limits.max_devices, max_rate_hz, restart_gap_s)
+        self._by_slot: dict[int, tuple[DeviceNavigation, Publisher]] = {}
         self._flushing = threading.Lock()
 
     # membership ---------------------------------------------------------------------------
@@ -556,8 +444,10 @@ class NavigationService:
         ns = self.service.namespace
 
         def make() -> tuple[DeviceNavigation, Publisher]:
-            navigation = DeviceNavigation(dev, self.params, self.max_rate_hz, self.restart_gap_s)
-            return navigation, self.service.publisher(keys.pose(ns, dev))
+            navigation = DeviceNavigation(dev, self.bank)
+            entry = navigation, self.service.publisher(keys.pose(ns, dev))
+            self._by_slot[navigation.slot] = entry
+            return entry
 
         (navigation, _), new = self.devices.get(dev, make)
         live = standby.live_blocks() if standby else []
@@ -578,7 +468,7 @@ class NavigationService:
         for block in _in_time_order(fetched):
             kept = _between(block, after, until)
             if kept is not None:
-                navigation.add_imu(kept)
+                navigation.add_imu(kept, poses=False)
                 after = float(kept.t_device[-1])
                 backfilled += len(kept)
         live = [b for b in (_between(block, after) for block in live) if b is not None]
@@ -669,8 +559,14 @@ class NavigationService:
         self.service.count("devices_given")
         given_to = self.owner(dev)
         self._publish_state(navigation, given_to)
+        self._forget(navigation)
         self.service.drop_publisher(publisher)
         self.service.log.info("device=%s given to=%s", dev, given_to)
+
+    def _forget(self, navigation: DeviceNavigation) -> None:
+        """Free the filter slot of a device no longer navigated here."""
+        self._by_slot.pop(navigation.slot, None)
+        navigation.release()
 
     def _publish_state(self, navigation: DeviceNavigation, given_to: str | None = None) -> None:
         state = navigation.state_message(self.instance, given_to)
@@ -697,7 +593,11 @@ class NavigationService:
 
     def expire_devices(self) -> None:
         """Forget idle devices: their filters, pose publishers and kept payloads."""
-        for name, (_, publisher) in self.devices.expire():
+        with self._flushing:
+            expired = self.devices.expire()
+            for _, (navigation, _) in expired:
+                self._forget(navigation)
+        for name, (_, publisher) in expired:
             self.service.drop_publisher(publisher)
             state_publisher = self._state_publishers.pop(name, None)
             if state_publisher is not None:
@@ -866,16 +766,42 @@ class NavigationService:
                 self._pending.setdefault(dev, []).extend(mine)
 
     def _pair_arrived_mag(self) -> None:
-        """Hand the corrected fields that came since the last flush to their devices' filters,
-        decoded together (common.bulk_decode.decode_blocks); one that fails is rejected on its
-        key."""
+        """Hand the corrected fields that came since the last flush to their devices' filters:
+        read in one bulk pass (common.bulk_decode.decode_each), the one-sample payloads in one
+        bank call; one that fails is rejected on its key."""
         arrived, self._arrived_mag = self._arrived_mag, []
-        for key, block in self.service.blocks_of(arrived, "mag"):
+        if not arrived:
+            return
+        columns, results = bulk_decode.decode_each(
+            [payload for _, payload in arrived], "mag", self.service.limits
+        )
+        rows: list[int] = []
+        slots: list[int] = []
+        now = time.monotonic()
+        for (key, _), result in zip(arrived, results, strict=True):
+            if isinstance(result, messages.PayloadError):
+                self.service.reject(key, result)
+                continue
             dev = self._key_device(key)
             entry = self.devices.find(dev) if dev is not None else None
-            if entry is not None:
-                entry[0].add_mag(block)
-                self.service.count("mag_samples", len(block))
+            if entry is None:
+                continue
+            navigation = entry[0]
+            if type(result) is int:
+                navigation.last_mag_host = now
+                rows.append(result)
+                slots.append(navigation.slot)
+            else:
+                navigation.add_mag(result)
+                self.service.count("mag_samples", len(result))
+        if rows:
+            index = np.array(rows, dtype=np.int64)
+            self.bank.add_fields(
+                np.array(slots, dtype=np.int64),
+                columns.column("counter")[index],
+                columns.contiguous("magnetic_field")[index],
+            )
+            self.service.count("mag_samples", len(rows))
 
     def flush_imu(self) -> None:
         """Navigate the payloads that came since the last flush (what the imu subscription took
@@ -889,37 +815,70 @@ class NavigationService:
             self._navigate_pending()
 
     def _navigate_pending(self) -> None:
+        """Navigate what waits: the rows of the flush's bulk decode of every device in one
+        filter-bank step, a device's decoded blocks (the few not read in bulk, and those of a
+        device taken up) one by one."""
         pending, self._pending = self._pending, {}
         columns, self._columns = self._columns, None
-        samples = (
-            tuple(columns.contiguous(name) for name in ("t_device", "acc", "gyr", "counter"))
-            if columns is not None
-            else None
-        )
+        rows: list[int] = []
+        slots: list[int] = []
         for dev, items in pending.items():
-            if samples is not None and all(type(item) is int for item in items):
-                self._navigate_rows(dev, items, samples)
+            entry = self._entry(dev)
+            if columns is not None and all(type(item) is int for item in items):
+                rows.extend(items)
+                slots.extend([entry[0].slot] * len(items))
                 continue
-            for block, payloads in _merged(
-                items, columns, self.restart_gap_s, self._pose_interval_s
-            ):
+            for item in items:
+                block = columns.block(item, item + 1) if type(item) is int else item
                 try:
                     self._navigate(dev, block.t_device, block.acc, block.gyr, block.counter)
                 except (messages.PayloadError, ValueError) as exc:
-                    self.service.reject(keys.imu(self.service.namespace, dev), exc, payloads)
+                    self.service.reject(keys.imu(self.service.namespace, dev), exc)
+        if rows:
+            self._step_rows(columns, rows, slots)
 
-    def _navigate_rows(self, dev: str, rows: list[int], samples: tuple[np.ndarray, ...]) -> None:
-        """A device's samples that are all rows of the flush's bulk decode, navigated from
-        slices of its columns ``samples`` (t_device, acc, gyr, counter; ``_row_runs``), without
-        making blocks."""
+    def _step_rows(self, columns: bulk_decode.Columns, rows: list[int], slots: list[int]) -> None:
+        """Step the bank over ``rows`` of the bulk decode ``columns`` (a device's in order),
+        each for the filter in ``slots``; publish the poses and states due."""
+        samples = [columns.contiguous(name) for name in ("t_device", "acc", "gyr", "counter")]
+        index = np.array(rows, dtype=np.int64)
+        if not (len(index) == len(samples[0]) and bool(np.all(np.diff(index) == 1))):
+            samples = [column[index] for column in samples]
         t, acc, gyr, counter = samples
-        for start, stop in _row_runs(rows, t, self.restart_gap_s, self._pose_interval_s):
-            try:
-                self._navigate(
-                    dev, t[start:stop], acc[start:stop], gyr[start:stop], counter[start:stop]
-                )
-            except (messages.PayloadError, ValueError) as exc:
-                self.service.reject(keys.imu(self.service.namespace, dev), exc, stop - start)
+        poses, pose_slots, restarts = self.bank.step(
+            np.array(slots, dtype=np.int64), t, acc, gyr, counter.astype(np.int64, copy=False)
+        )
+        self.service.count("imu_samples", len(index))
+        self._published(poses, pose_slots, restarts)
+
+    def _entry(self, dev: str) -> tuple[DeviceNavigation, Publisher]:
+        """The filter and pose publisher of ``dev``, taken up (``_take``) when it has none."""
+        entry = self.devices.find(dev)
+        if entry is None:
+            self._take(dev, self.standby.pop(dev))
+            entry = self.devices.find(dev)
+        return entry
+
+    def _published(self, poses: np.ndarray, pose_slots: np.ndarray, restarts: int) -> None:
+        """Put the pose rows due (their filters' slots ``pose_slots``), then count the restarts
+        and publish the states due (the bank's events)."""
+        if len(poses):
+            t_host, now = time.time(), time.monotonic()
+            by_slot = self._by_slot
+            for row, slot in zip(poses, pose_slots.tolist(), strict=True):
+                device, publisher = by_slot[slot]
+                publisher.put(device.pose_encoder.encode(row, t_host, device.mag_aided(now)))
+            self.service.count("poses", len(poses))
+        if restarts:
+            self.service.count("filter_restarts", restarts)
+        for slot, events in self.bank.take_events():
+            entry = self._by_slot.get(slot)
+            if entry is None:
+                continue
+            if events & EVENT_RESTARTED:
+                self.service.log.warning("device=%s filter_restart gap", entry[0].device)
+            if events & EVENT_STATE_DUE:
+                self._publish_state(entry[0])
 
     def on_imu(self, key: str, block: messages.ImuBlock) -> None:
         """Run the block through its device's filter; publish the pose and state that are due."""
@@ -928,22 +887,10 @@ class NavigationService:
     def _navigate(
         self, dev: str, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
     ) -> None:
-        entry = self.devices.find(dev)
-        if entry is None:
-            self._take(dev, self.standby.pop(dev))
-            entry = self.devices.find(dev)
-        device, publisher = entry
-        restarts = device.restarts
-        row = device.add_samples(t, acc, gyr, counter)
+        device, _ = self._entry(dev)
+        rows, restarts = device.run(t, acc, gyr, counter)
         self.service.count("imu_samples", len(t))
-        if device.restarts != restarts:
-            self.service.count("filter_restarts", device.restarts - restarts)
-            self.service.log.warning("device=%s filter_restart gap", device.device)
-        if row is not None:
-            publisher.put(device.pose_payload(row))
-            self.service.count("poses")
-        if device.state_due():
-            self._publish_state(device)
+        self._published(rows, np.full(len(rows), device.slot, dtype=np.int64), restarts)
 
     def on_mag_payload(self, key: str, payload: bytes) -> None:
         """A corrected magnetometer payload: kept for pairing at the next flush when this

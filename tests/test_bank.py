@@ -1,0 +1,165 @@
+"""FilterBank: many devices' filters stepped in one call give what each device's filter gives
+alone, message by message."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_ins import walk_like
+
+from common.ins import kernel as K
+from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT_INT, FilterBank
+from common.ins.filter import Navigator, NavParams
+
+RATE_HZ = 400.0
+
+
+def bank_of(capacity: int, max_rate_hz: float = 100.0) -> FilterBank:
+    return FilterBank(
+        NavParams(mag=True),
+        capacity,
+        max_rate_hz=max_rate_hz,
+        restart_gap_s=2.0,
+        state_period_s=0.5,
+        pair_counts=8,
+    )
+
+
+def one(value) -> np.ndarray:
+    return np.array([value], dtype=np.int64)
+
+
+@pytest.fixture(scope="module")
+def walks():
+    """Three devices' walks, with a magnetometer field for each sample."""
+    out = []
+    for seed, laps in ((1, 6), (2, 7), (3, 6)):
+        t, acc, gyr = walk_like(laps, RATE_HZ, seed=seed)
+        field = np.tile([20.0, 0.0, -40.0], (len(t), 1))
+        out.append((t, acc, gyr, field))
+    n = min(len(w[0]) for w in out)
+    return [tuple(column[:n] for column in walk) for walk in out]
+
+
+def run_alone(walk, stop: int):
+    """One bank slot given each sample as a message of its own (its field first when due)."""
+    bank = bank_of(1)
+    slot = one(bank.take_slot())
+    t, acc, gyr, field = walk
+    poses = []
+    for k in range(stop):
+        if k % 4 == 0:
+            bank.add_fields(slot, one(k), field[k : k + 1])
+        rows, _, _ = bank.step(slot, t[k : k + 1], acc[k : k + 1], gyr[k : k + 1], one(k))
+        poses.extend(rows)
+    return bank, poses
+
+
+def test_devices_stepped_together_give_each_device_alone_message_by_message(walks):
+    """Three devices, 16 samples of each per step (fields first), in one bank: every pose row
+    and the final state of each are those of the device stepped alone sample by sample."""
+    bank = bank_of(3)
+    slots = [bank.take_slot() for _ in walks]
+    n = len(walks[0][0]) - len(walks[0][0]) % 16
+    poses = {slot: [] for slot in slots}
+    for start in range(0, n, 16):
+        batch = range(start, start + 16)
+        fields = [(s, k) for s in range(3) for k in batch if k % 4 == 0]
+        bank.add_fields(
+            np.array([slots[s] for s, _ in fields]),
+            np.array([k for _, k in fields]),
+            np.array([walks[s][3][k] for s, k in fields]),
+        )
+        order = [(s, k) for s in range(3) for k in batch]
+        rows, pose_slots, restarts = bank.step(
+            np.array([slots[s] for s, _ in order]),
+            np.array([walks[s][0][k] for s, k in order]),
+            np.array([walks[s][1][k] for s, k in order]),
+            np.array([walks[s][2][k] for s, k in order]),
+            np.array([k for _, k in order]),
+        )
+        assert restarts == 0
+        for row, slot in zip(rows, pose_slots, strict=True):
+            poses[int(slot)].append(row)
+    for s, slot in enumerate(slots):
+        alone, expected = run_alone(walks[s], n)
+        assert len(poses[slot]) == len(expected) > n // 4
+        np.testing.assert_array_equal(np.array(poses[slot]), np.array(expected))
+        np.testing.assert_array_equal(bank.SF[slot], alone.SF[0])
+        np.testing.assert_array_equal(bank.P[slot], alone.P[0])
+        assert bank.XI[slot, SLOT_INT.paired] == alone.XI[0, SLOT_INT.paired] > n // 5
+        assert bank.navigator(slot).counters() == alone.navigator(0).counters()
+
+
+def test_a_message_of_many_samples_gets_one_pose_after_its_last_sample(walks):
+    t, acc, gyr, _ = walks[0]
+    bank = bank_of(1, max_rate_hz=1e6)
+    slot = bank.take_slot()
+    rows, pose_slots, _ = bank.step(
+        np.full(400, slot), t[:400], acc[:400], gyr[:400], np.arange(400), block=True
+    )
+    assert len(rows) == 1 and rows[0, K.OUT.t] == t[399] and pose_slots.tolist() == [slot]
+    alone = Navigator(NavParams(mag=True))
+    alone.push_rows(t[:400], acc[:400], gyr[:400])
+    np.testing.assert_array_equal(rows[0, : K.OUT.heading_update], alone.predict_row()[0, :-2])
+
+
+def test_a_clock_jump_restarts_that_device_only_and_flags_it(walks):
+    t, acc, gyr, _ = walks[0]
+    bank = bank_of(2)
+    a, b = bank.take_slot(), bank.take_slot()
+    n = 800
+    bank.step(np.full(n, a), t[:n], acc[:n], gyr[:n], np.arange(n))
+    bank.step(np.full(n, b), t[:n], acc[:n], gyr[:n], np.arange(n))
+    bank.take_events()
+    later = t[n : 2 * n] + 10.0
+    _, _, restarts = bank.step(
+        np.concatenate([np.full(n, a), np.full(n, b)]),
+        np.concatenate([later, t[n : 2 * n]]),
+        np.concatenate([acc[n : 2 * n]] * 2),
+        np.concatenate([gyr[n : 2 * n]] * 2),
+        np.concatenate([np.arange(n, 2 * n)] * 2),
+    )
+    assert restarts == 1
+    events = dict(bank.take_events())
+    assert events[a] & EVENT_RESTARTED and not events.get(b, 0) & EVENT_RESTARTED
+    assert events[b] & EVENT_STATE_DUE
+    assert bank.navigator(a).counters()["received"] == n
+    assert bank.navigator(b).counters()["received"] == 2 * n
+    fresh = bank_of(1)
+    slot = fresh.take_slot()
+    fresh.step(np.full(n, slot), later, acc[n : 2 * n], gyr[n : 2 * n], np.arange(n, 2 * n))
+    np.testing.assert_array_equal(bank.SF[a], fresh.SF[slot])
+
+
+def test_fields_pair_with_their_counter_or_the_first_sample_after_it_and_are_bounded():
+    bank = bank_of(1)
+    slot = one(bank.take_slot())
+    values = np.tile([20.0, 0.0, -40.0], (100, 1))
+    bank.add_fields(np.full(100, slot[0]), np.arange(100), values)
+    assert len(bank.waiting_fields(0)) == 64
+    assert bank.waiting_fields(0)[0][0] == 36
+    t = np.array([0.0])
+    bank.step(slot, t, np.array([[0.0, 0.0, 9.8]]), np.zeros((1, 3)), one(40))
+    assert bank.XI[0, SLOT_INT.paired] == 1
+    assert [c for c, _ in bank.waiting_fields(0)][:2] == [41, 42]
+    bank.step(slot, t + 0.01, np.array([[0.0, 0.0, 9.8]]), np.zeros((1, 3)), one(200))
+    assert bank.waiting_fields(0) == []
+    assert bank.navigator(0).counters()["mag_invalid"] == 1
+
+
+def test_slots_are_bounded_and_a_released_slot_starts_afresh(walks):
+    t, acc, gyr, _ = walks[0]
+    bank = bank_of(2)
+    a, b = bank.take_slot(), bank.take_slot()
+    with pytest.raises(IndexError, match="all 2 filter slots"):
+        bank.take_slot()
+    bank.add_fields(one(a), one(5), np.ones((1, 3)))
+    bank.step(np.full(100, a), t[:100], acc[:100], gyr[:100], np.arange(100))
+    bank.release_slot(a)
+    again = bank.take_slot()
+    assert again == a and bank.waiting_fields(a) == []
+    assert bank.navigator(a).counters()["received"] == 0 and not bank.navigator(a).aligned
+    assert b != a
+    with pytest.raises(ValueError, match="capacity"):
+        bank_of(0)
