@@ -21,7 +21,8 @@ samples still waiting for their stance window (common.ins.causal); the stance-co
 is what the next pose starts from. A corrected magnetometer sample is paired with the first imu
 sample at or after its packet counter (within MAG_PAIR_COUNTS), so the magnetometer never holds
 a sample back. A jump of the device clock by more than RESTART_GAP_S (or backwards) restarts
-that device's filter.
+that device's filter. The filters of all the devices an instance navigates live in one
+common.ins.bank.FilterBank, which runs a flush's samples of every device in one compiled call.
 """
 
 from __future__ import annotations
@@ -805,10 +806,10 @@ class NavigationService:
 
     def flush_imu(self) -> None:
         """Navigate the payloads that came since the last flush (what the imu subscription took
-        off its channel at once): the corrected fields that came meanwhile first, then each
-        device's samples in one filter run, with one pose and state when due. The fields are
-        taken here, on the thread that pairs them, rather than by a thread of their own
-        contending for the GIL while a pose is put."""
+        off its channels in a round): the corrected fields that came meanwhile first, then every
+        device's samples in one step of the filter bank, with the poses and states due. The
+        fields are taken here, on the thread that pairs them, rather than by a thread of their
+        own contending for the GIL while a pose is put."""
         with self._flushing:
             self._pair_arrived_mag()
             self._route_arrived()
