@@ -199,11 +199,13 @@ class DeviceNavigation:
             if state.last_pose_t is not None:
                 x[SLOT.posed_until] = x[SLOT.published_t] = state.last_pose_t
 
-    def pose_payload(self, row: np.ndarray, t_host: float | None = None) -> bytes:
+    def pose_payload(
+        self, row: np.ndarray, t_host: float | None = None, now: float | None = None
+    ) -> bytes:
         """The pose payload of one kernel output row (N_OUT,), stamped ``t_host`` (s, Unix;
-        now when None)."""
+        now when None), mag-aided as of ``now`` (``mag_aided``)."""
         return self.pose_encoder.encode(
-            row, time.time() if t_host is None else t_host, self.mag_aided()
+            row, time.time() if t_host is None else t_host, self.mag_aided(now)
         )
 
     def details(self) -> dict:
@@ -824,10 +826,9 @@ class NavigationService:
         rows: list[int] = []
         slots: list[int] = []
         for dev, items in pending.items():
-            entry = self._entry(dev)
             if columns is not None and all(type(item) is int for item in items):
                 rows.extend(items)
-                slots.extend([entry[0].slot] * len(items))
+                slots.extend([self._entry(dev)[0].slot] * len(items))
                 continue
             for item in items:
                 block = columns.block(item, item + 1) if type(item) is int else item
@@ -868,7 +869,7 @@ class NavigationService:
             by_slot = self._by_slot
             for row, slot in zip(poses, pose_slots.tolist(), strict=True):
                 device, publisher = by_slot[slot]
-                publisher.put(device.pose_encoder.encode(row, t_host, device.mag_aided(now)))
+                publisher.put(device.pose_payload(row, t_host, now))
             self.service.count("poses", len(poses))
         if restarts:
             self.service.count("filter_restarts", restarts)
