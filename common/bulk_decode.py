@@ -1,12 +1,14 @@
-"""Many one-sample block payloads (imu, mag) decoded at once, in compiled code.
+"""Many block payloads (imu, mag) decoded at once, in compiled code.
 
 A live device sends one sample per message, hundreds per second per device; unpacking and
 checking each in Python costs several times what navigating it does. ``decode_columns`` reads a
 batch of payloads in one pass of a numba function over their joined bytes and gives their
-columns. It accepts only what it checks completely: a msgpack map of the kind's fields
-(``messages.FIELDS``) with ``v`` the schema version and ``n`` 1, every field of its kind and
-width, floats finite and within ``limits.PHYSICAL_RANGE``, no field twice, no nil, ASCII strings,
-no bytes after the map. Every other payload is marked for the general path
+columns, a row per sample. It accepts only what it checks completely: a msgpack map of the
+kind's fields (``messages.FIELDS``) with ``v`` the schema version and ``n`` its number of
+samples (1, or up to ``max_samples`` when asked, with device time not going back and counters
+increasing inside it, as ``limits.check_message`` asks), every field of its kind and width,
+floats finite and within ``limits.PHYSICAL_RANGE``, no field twice, no nil, ASCII strings, no
+bytes after the map. Every other payload is marked for the general path
 (``messages.decode`` then ``limits.check_message``), which decodes it or says what is wrong; so
 a payload accepted here decodes there to the same values.
 """
@@ -29,6 +31,9 @@ KINDS = ("imu", "mag")
 
 ROLE_VERSION, ROLE_TYPE, ROLE_COUNT, ROLE_STRING, ROLE_INTEGER, ROLE_COLUMN = range(6)
 _LITTLE_ENDIAN = sys.byteorder == "little"
+ROW_BYTES_AT_LEAST = 4
+"""Fewer bytes than any sample of a block kind packs into (its time, counter and columns take
+one byte each at the least): a payload of L bytes holds at most L // 4 samples."""
 
 
 KEY_START, KEY_LENGTH, KEY_ROLE, KEY_WIDTH, KEY_FLOAT, KEY_FINITE, KEY_SLOT, KEY_REQUIRED = range(8)
@@ -52,6 +57,10 @@ class _Table:
     columns: dict[str, tuple[bool, int, int]]
     """Each per-sample column by name: stored as float, its first slot, its width (0: one
     value per sample)."""
+    time_slot: int
+    """The float slot of device time, which may not go back inside a block (-1: none)."""
+    counter_slot: int
+    """The integer slot of the packet counter, which must increase inside a block (-1: none)."""
 
 
 def _table(kind: str) -> _Table:
@@ -88,6 +97,11 @@ def _table(kind: str) -> _Table:
             filled[store] += 2 if store == "str" else max(width, 1)
         keys[k] = (start, len(name), role, width, store == "float", finite, slot, required)
         start += len(name)
+    columns = {
+        row[0]: (bool(key[KEY_FLOAT]), int(key[KEY_SLOT]), int(key[KEY_WIDTH]))
+        for row, key in zip(rows, keys, strict=True)
+        if key[KEY_ROLE] == ROLE_COLUMN
+    }
     return _Table(
         names=tuple(row[0] for row in rows),
         keys=keys,
@@ -96,11 +110,9 @@ def _table(kind: str) -> _Table:
         type_bytes=np.frombuffer(kind.encode(), dtype=np.uint8).copy(),
         n_floats=sizes["float"],
         n_ints=sizes["int"] + sizes["str"],
-        columns={
-            row[0]: (bool(key[KEY_FLOAT]), int(key[KEY_SLOT]), int(key[KEY_WIDTH]))
-            for row, key in zip(rows, keys, strict=True)
-            if key[KEY_ROLE] == ROLE_COLUMN
-        },
+        columns=columns,
+        time_slot=columns["t_device"][1] if "t_device" in columns else -1,
+        counter_slot=columns["counter"][1] if "counter" in columns else -1,
     )
 
 
@@ -213,11 +225,19 @@ def _skip(buf, i, end):
 
 
 @numba.njit(cache=True)
-def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints, patterns):
-    """Parse the payloads of ``lengths`` bytes each, one after another in ``buf``; per payload
-    p: flags[p, 0] accepted, flags[p, 1 + k] key k present (also as bit k of patterns[p]); its
-    float columns in floats[p], integers then string (start, length) pairs in ints[p]. Returns
-    how many were accepted."""
+def _parse(
+    buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints, patterns, starts,
+    max_rows, time_slot, counter_slot,
+):  # fmt: skip
+    """Parse the payloads of ``lengths`` bytes each, one after another in ``buf``. Payload p
+    takes rows starts[p]..starts[p + 1] - 1: its samples when accepted (at most ``max_rows``,
+    and at most its length / ROW_BYTES_AT_LEAST), else one row, refused. Per row r of p:
+    flags[r, 0] accepted, flags[r, 1 + k] key k present (also as bit k of patterns[r]), its
+    float columns in floats[r], integers then string (start, length) pairs in ints[r] (the
+    payload's own fields repeated on each of its rows). A payload of several samples must keep
+    device time (float slot ``time_slot``) from going back and counters (integer slot
+    ``counter_slot``) increasing, as limits.check_message asks. Returns how many payloads were
+    accepted."""
     bits8 = np.zeros(8, dtype=np.uint8)
     bits4 = np.zeros(4, dtype=np.uint8)
     as_f8 = bits8.view(np.float64)
@@ -225,13 +245,19 @@ def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints
     n_keys = len(keys)
     start = 0
     accepted = 0
+    row0 = 0
     for p in range(len(lengths)):
         end = start + lengths[p]
         i = start
         start = end
-        flags[p, :] = False
-        patterns[p] = 0
+        starts[p] = row0
+        flags[row0, :] = False
+        patterns[row0] = 0
+        limit = min(max_rows, max(1, lengths[p] // ROW_BYTES_AT_LEAST))
+        nrows = -1
+        count = -1
         if i >= end or not (0x80 <= buf[i] <= 0x8F):
+            row0 += 1
             continue
         entries = buf[i] & 0x0F
         i += 1
@@ -258,19 +284,21 @@ def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints
                     good = False
                     break
                 continue
-            if flags[p, 1 + k]:
+            if flags[row0, 1 + k]:
                 good = False
                 break
-            flags[p, 1 + k] = True
+            flags[row0, 1 + k] = True
             r = keys[k, KEY_ROLE]
             at_slot = keys[k, KEY_SLOT]
             if r == ROLE_VERSION or r == ROLE_COUNT or r == ROLE_INTEGER:
                 ok, integer, value, _, i = _number(buf, i, end, bits8, as_f8, bits4, as_f4)
-                if not ok or not integer or (r != ROLE_INTEGER and value != 1):
+                if not ok or not integer or (r == ROLE_VERSION and value != 1):
                     good = False
                     break
-                if r == ROLE_INTEGER:
-                    ints[p, at_slot] = value
+                if r == ROLE_COUNT:
+                    count = value
+                elif r == ROLE_INTEGER:
+                    ints[row0, at_slot] = value
             elif r == ROLE_TYPE or r == ROLE_STRING:
                 at, length, i = _string(buf, i, end)
                 if length < 0:
@@ -286,49 +314,78 @@ def _parse(buf, lengths, keys, bound, key_bytes, type_bytes, flags, floats, ints
                     if not good:
                         break
                 else:
-                    ints[p, at_slot] = at
-                    ints[p, at_slot + 1] = length
+                    ints[row0, at_slot] = at
+                    ints[row0, at_slot + 1] = length
             else:
                 rows, i = _array(buf, i, end)
-                if rows != 1:
+                if rows < 1 or rows > limit or (nrows >= 0 and rows != nrows):
                     good = False
                     break
+                nrows = rows
                 w = keys[k, KEY_WIDTH]
-                if w > 0:
-                    items, i = _array(buf, i, end)
-                    if items != w:
-                        good = False
-                        break
-                for c in range(max(w, 1)):
-                    ok, integer, value, real, i = _number(buf, i, end, bits8, as_f8, bits4, as_f4)
-                    if not ok:
-                        good = False
-                        break
-                    if keys[k, KEY_FLOAT]:
-                        x = np.float64(value) if integer else real
-                        if (keys[k, KEY_FINITE] and not np.isfinite(x)) or abs(x) > bound[k]:
+                for j in range(rows):
+                    if w > 0:
+                        items, i = _array(buf, i, end)
+                        if items != w:
                             good = False
                             break
-                        floats[p, at_slot + c] = x
-                    elif integer:
-                        ints[p, at_slot + c] = value
-                    else:
-                        good = False
+                    for c in range(max(w, 1)):
+                        ok, integer, value, real, i = _number(
+                            buf, i, end, bits8, as_f8, bits4, as_f4
+                        )
+                        if not ok:
+                            good = False
+                            break
+                        if keys[k, KEY_FLOAT]:
+                            x = np.float64(value) if integer else real
+                            if (keys[k, KEY_FINITE] and not np.isfinite(x)) or abs(x) > bound[k]:
+                                good = False
+                                break
+                            floats[row0 + j, at_slot + c] = x
+                        elif integer:
+                            ints[row0 + j, at_slot + c] = value
+                        else:
+                            good = False
+                            break
+                    if not good:
                         break
                 if not good:
                     break
-        if not good or i != end:
-            continue
+        if good and (i != end or nrows < 1 or count != nrows):
+            good = False
         pattern = np.int64(0)
         for q in range(n_keys):
-            if flags[p, 1 + q]:
+            if flags[row0, 1 + q]:
                 pattern |= np.int64(1) << q
             elif keys[q, KEY_REQUIRED]:
                 good = False
-        patterns[p] = pattern
-        flags[p, 0] = good
-        if good:
-            accepted += 1
+        if good and nrows > 1:
+            for j in range(1, nrows):
+                if time_slot >= 0 and floats[row0 + j, time_slot] < floats[row0 + j - 1, time_slot]:
+                    good = False
+                if counter_slot >= 0:
+                    if ints[row0 + j, counter_slot] <= ints[row0 + j - 1, counter_slot]:
+                        good = False
+        if not good:
+            flags[row0, :] = False
+            patterns[row0] = 0
+            row0 += 1
+            continue
+        patterns[row0] = pattern
+        flags[row0, 0] = True
+        for j in range(1, nrows):
+            flags[row0 + j, :] = flags[row0, :]
+            patterns[row0 + j] = pattern
+            for q in range(n_keys):
+                role = keys[q, KEY_ROLE]
+                if flags[row0, 1 + q] and (role == ROLE_INTEGER or role == ROLE_STRING):
+                    slot = keys[q, KEY_SLOT]
+                    ints[row0 + j, slot] = ints[row0, slot]
+                    if role == ROLE_STRING:
+                        ints[row0 + j, slot + 1] = ints[row0, slot + 1]
+        accepted += 1
+        row0 += nrows
+    starts[len(lengths)] = row0
     return accepted
 
 
@@ -337,8 +394,10 @@ _TABLES = {kind: _table(kind) for kind in KINDS}
 
 @dataclass(slots=True)
 class Columns:
-    """The columns of a batch of payloads of one kind; rows of payloads not ``accepted`` hold
-    nothing (give those to ``messages.decode``)."""
+    """The columns of a batch of payloads of one kind, a row per sample: payload p's rows are
+    ``rows(p)``; a payload not ``accepted`` has one row holding nothing (give it to
+    ``messages.decode``). A payload's own fields (a string, an integer) are on each of its
+    rows."""
 
     kind: str
     flags: np.ndarray
@@ -346,22 +405,35 @@ class Columns:
     ints: np.ndarray
     buffer: bytes
     patterns: np.ndarray
-    """Per payload, which fields it carries, as the bits of one integer."""
+    """Per row, which fields its payload carries, as the bits of one integer."""
     all_accepted: bool
     """Whether every payload was read here."""
+    starts: np.ndarray
+    """Per payload its first row, then the number of rows: (payloads + 1,)."""
     _made: dict[str, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def accepted(self) -> np.ndarray:
         """Per payload, whether it was read here."""
-        return self.flags[:, 0]
+        return self.flags[self.starts[:-1], 0]
+
+    @property
+    def ends(self) -> np.ndarray:
+        """Per row, whether it is the last sample of its payload."""
+        last = np.zeros(len(self.patterns), dtype=np.bool_)
+        last[self.starts[1:] - 1] = True
+        return last
+
+    def rows(self, payload: int) -> range:
+        """The rows of ``payload``."""
+        return range(int(self.starts[payload]), int(self.starts[payload + 1]))
 
     def _key(self, name: str) -> np.ndarray:
         table = _TABLES[self.kind]
         return table.keys[table.names.index(name)]
 
     def column(self, name: str) -> np.ndarray:
-        """A per-sample column: (payloads,) or (payloads, width), the dtype of its field."""
+        """A per-sample column: (rows,) or (rows, width), the dtype of its field."""
         found = _TABLES[self.kind].columns.get(name)
         if found is None:
             raise KeyError(f"{name!r} is not a column of {self.kind!r}")
@@ -371,7 +443,7 @@ class Columns:
 
     def contiguous(self, name: str) -> np.ndarray:
         """``column(name)`` as a C-contiguous array, made once: a run of rows of it is a
-        C-contiguous slice. (The column of one payload is one already.)"""
+        C-contiguous slice. (The column of one row is one already.)"""
         array = self._made.get(name)
         if array is None:
             array = self.column(name)
@@ -382,10 +454,10 @@ class Columns:
 
     def has(self, name: str) -> np.ndarray:
         """Per payload, whether it carries field ``name``."""
-        return self.flags[:, 1 + _TABLES[self.kind].names.index(name)]
+        return self.flags[self.starts[:-1], 1 + _TABLES[self.kind].names.index(name)]
 
     def value(self, name: str, row: int) -> str | int:
-        """A field that is not a column (a string or an integer) of payload ``row``."""
+        """A field that is not a column (a string or an integer) of the payload of ``row``."""
         key = self._key(name)
         slot = int(key[KEY_SLOT])
         if key[KEY_ROLE] == ROLE_INTEGER:
@@ -394,8 +466,8 @@ class Columns:
         return self.buffer[at : at + length].decode("ascii")
 
     def block(self, start: int, stop: int) -> messages.Message:
-        """The accepted payloads ``start``..``stop - 1`` as one block: columns joined, the
-        other fields from the first. ValueError when an optional field is in some only."""
+        """The accepted rows ``start``..``stop - 1`` as one block: columns joined, the other
+        fields from the first. ValueError when an optional field is in some only."""
         pattern = int(self.patterns[start])
         if stop - start > 1 and not (self.patterns[start:stop] == pattern).all():
             raise ValueError("an optional field is in some of the samples only")
@@ -440,8 +512,9 @@ def _plan(kind: str, pattern: int) -> tuple[tuple[str, int, int, int, bool], ...
     return plan
 
 
-def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
-    """Parse ``payloads`` (each one msgpack message) as one-sample ``kind`` blocks; see the
+def decode_columns(payloads: Sequence[bytes], kind: str, max_samples: int = 1) -> Columns:
+    """Parse ``payloads`` (each one msgpack message) as ``kind`` blocks of at most
+    ``max_samples`` samples (give limits.max_block's, as limits.check_message does); see the
     module docstring for what is accepted."""
     if kind not in _TABLES:
         raise ValueError(f"{kind!r} is not read in bulk; one of {', '.join(KINDS)}")
@@ -449,33 +522,44 @@ def decode_columns(payloads: Sequence[bytes], kind: str) -> Columns:
     count = len(payloads)
     buffer = b"".join(payloads)
     lengths = np.array([len(p) for p in payloads], dtype=np.int64)
-    flags = np.empty((count, 1 + len(table.names)), dtype=np.bool_)
-    floats = np.empty((count, table.n_floats))
-    ints = np.empty((count, table.n_ints), dtype=np.int64)
-    patterns = np.empty(count, dtype=np.int64)
+    if max_samples > 1:
+        capacity = int(np.minimum(max_samples, np.maximum(1, lengths // ROW_BYTES_AT_LEAST)).sum())
+    else:
+        capacity = count
+    flags = np.empty((capacity, 1 + len(table.names)), dtype=np.bool_)
+    floats = np.empty((capacity, table.n_floats))
+    ints = np.empty((capacity, table.n_ints), dtype=np.int64)
+    patterns = np.empty(capacity, dtype=np.int64)
+    starts = np.empty(count + 1, dtype=np.int64)
     buf = np.frombuffer(buffer, dtype=np.uint8)
     accepted = _parse(
         buf, lengths, table.keys, table.bound, table.key_bytes, table.type_bytes,
-        flags, floats, ints, patterns,
+        flags, floats, ints, patterns, starts, max(1, max_samples), table.time_slot,
+        table.counter_slot,
     )  # fmt: skip
-    return Columns(kind, flags, floats, ints, buffer, patterns, accepted == count)
+    used = int(starts[count]) if count else 0
+    if used < capacity:
+        flags, floats, ints, patterns = flags[:used], floats[:used], ints[:used], patterns[:used]
+    return Columns(kind, flags, floats, ints, buffer, patterns, accepted == count, starts)
 
 
 def decode_each(
     payloads: Sequence[bytes], kind: str, limits: Limits = DEFAULT_LIMITS
-) -> tuple[Columns, list[int | messages.Message | messages.PayloadError]]:
-    """Every payload read: one bulk pass (``decode_columns``) and, per payload, its row there
-    when accepted, else its block decoded and checked alone (``messages.decode``,
-    ``limits.check_message``), else the reason it was refused."""
-    columns = decode_columns(payloads, kind)
+) -> tuple[Columns, list[range | messages.Message | messages.PayloadError]]:
+    """Every payload read: one bulk pass (``decode_columns``, blocks of up to
+    ``limits.max_block`` samples) and, per payload, its rows there when accepted, else its
+    block decoded and checked alone (``messages.decode``, ``limits.check_message``), else the
+    reason it was refused."""
+    columns = decode_columns(payloads, kind, limits.max_block.get(kind, 1))
+    starts = columns.starts.tolist()
     if columns.all_accepted:
-        return columns, list(range(len(payloads)))
-    results: list[int | messages.Message | messages.PayloadError] = []
-    for row, (payload, accepted) in enumerate(
+        return columns, [range(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+    results: list[range | messages.Message | messages.PayloadError] = []
+    for index, (payload, accepted) in enumerate(
         zip(payloads, columns.accepted.tolist(), strict=True)
     ):
         if accepted:
-            results.append(row)
+            results.append(range(starts[index], starts[index + 1]))
             continue
         try:
             block = messages.decode(payload, kind)
@@ -491,39 +575,43 @@ def decode_blocks(
 ) -> tuple[list[tuple[str, messages.Message]], list[tuple[str, messages.PayloadError]]]:
     """The payloads of ``entries`` ((key, payload) in arrival order) as blocks per key, in the
     order of each key's first payload (``decode_each``): a key's consecutive rows joined into
-    one block where ``limits.check_message`` takes the join (else one block each). Also the
-    payloads refused, each with its key and the reason."""
+    one block where ``limits.check_message`` takes the join (else one block per payload). Also
+    the payloads refused, each with its key and the reason."""
     by_key: dict[str, list[bytes]] = {}
     for key, payload in entries:
         by_key.setdefault(key, []).append(payload)
     columns, results = decode_each([p for ps in by_key.values() for p in ps], kind, limits)
     blocks: list[tuple[str, messages.Message]] = []
     refused: list[tuple[str, messages.PayloadError]] = []
-    row = 0
+    index = 0
     for key, payloads in by_key.items():
-        run = row
-        for result in results[row : row + len(payloads)]:
-            if type(result) is not int:
-                blocks.extend((key, block) for block in _joined(columns, run, row, limits))
-                run = row + 1
-                if isinstance(result, messages.PayloadError):
-                    refused.append((key, result))
-                else:
-                    blocks.append((key, result))
-            row += 1
-        blocks.extend((key, block) for block in _joined(columns, run, row, limits))
+        run: list[range] = []
+        for result in results[index : index + len(payloads)]:
+            if type(result) is range:
+                run.append(result)
+                continue
+            blocks.extend((key, block) for block in _joined(columns, run, limits))
+            run = []
+            if isinstance(result, messages.PayloadError):
+                refused.append((key, result))
+            else:
+                blocks.append((key, result))
+        index += len(payloads)
+        blocks.extend((key, block) for block in _joined(columns, run, limits))
     return blocks, refused
 
 
-def _joined(columns: Columns, start: int, stop: int, limits: Limits) -> list[messages.Message]:
-    """Accepted rows start..stop - 1 as one block, or one block each when they do not join."""
-    if stop <= start:
+def _joined(columns: Columns, run: list[range], limits: Limits) -> list[messages.Message]:
+    """The accepted payloads of ``run`` (their rows, consecutive) as one block, or one block
+    each when they do not join."""
+    if not run:
         return []
-    if stop - start > 1:
+    start, stop = run[0].start, run[-1].stop
+    if len(run) > 1:
         try:
             block = columns.block(start, stop)
             check_message(block, limits)
             return [block]
         except (messages.PayloadError, ValueError):
             pass
-    return [columns.block(row, row + 1) for row in range(start, stop)]
+    return [columns.block(rows.start, rows.stop) for rows in run]

@@ -91,6 +91,48 @@ def test_devices_stepped_together_give_each_device_alone_message_by_message(walk
         assert bank.navigator(slot).counters() == alone.navigator(0).counters()
 
 
+def test_messages_of_several_samples_in_one_step_pose_as_given_one_by_one(walks):
+    """Two devices' messages of 1 to 4 samples, interleaved in one step with ``ends`` marking
+    each message's last sample: the poses (only after a message's last sample) and final
+    states of each device given its messages one by one."""
+    sizes = (1, 3, 2, 4)
+    bank = bank_of(2, max_rate_hz=400.0)
+    slots = [bank.take_slot(), bank.take_slot()]
+    alone = [bank_of(1, max_rate_hz=400.0) for _ in slots]
+    for one_bank in alone:
+        one_bank.take_slot()
+    expected = [[], []]
+    order, ends = [], []
+    n = 600
+    for d, walk in enumerate(walks[:2]):
+        t, acc, gyr, _ = walk
+        at = k = 0
+        while at + sizes[k % 4] <= n:
+            s = slice(at, at + sizes[k % 4])
+            rows, _, _ = alone[d].step(
+                np.zeros(s.stop - s.start, dtype=np.int64), t[s], acc[s], gyr[s],
+                np.arange(s.start, s.stop), block=True,
+            )  # fmt: skip
+            expected[d].extend(rows)
+            order.extend((d, i) for i in range(s.start, s.stop))
+            ends.extend([False] * (s.stop - s.start - 1) + [True])
+            at, k = s.stop, k + 1
+    index = np.argsort([i + 0.5 * d for d, i in order], kind="stable")
+    picked = [order[j] for j in index]
+    rows_t = np.array([walks[d][0][i] for d, i in picked])
+    rows_acc = np.array([walks[d][1][i] for d, i in picked])
+    rows_gyr = np.array([walks[d][2][i] for d, i in picked])
+    rows, pose_slots, _ = bank.step(
+        np.array([slots[d] for d, _ in picked], dtype=np.int64), rows_t, rows_acc, rows_gyr,
+        np.array([i for _, i in picked], dtype=np.int64), ends=np.array(ends)[index],
+    )  # fmt: skip
+    for d, slot in enumerate(slots):
+        mine = rows[pose_slots == slot]
+        assert len(mine) == len(expected[d]) > 10
+        np.testing.assert_array_equal(mine, np.array(expected[d]))
+        np.testing.assert_array_equal(bank.SF[slot], alone[d].SF[0])
+
+
 def test_a_message_of_many_samples_gets_one_pose_after_its_last_sample(walks):
     t, acc, gyr, _ = walks[0]
     bank = bank_of(1, max_rate_hz=1e6)

@@ -11,7 +11,7 @@ import pytest
 from conftest import shared_data_path
 
 from common import bulk_decode, messages
-from common.limits import check_message
+from common.limits import DEFAULT_LIMITS, check_message
 from services.acquisition.replay import MTLogReplay
 from services.acquisition.service import blocks
 
@@ -191,28 +191,18 @@ def general_result(payload: bytes) -> messages.Message | None:
     return block
 
 
-@pytest.mark.data
-def test_every_truncation_and_random_corruption_of_real_payloads():
-    """Whatever bulk decoding accepts, the general path accepts with the same values; every
-    cut short payload is refused."""
-    real = one_sample_payloads(CAPTURES[0])["imu"][:20]
-    rng = np.random.default_rng(7)
-    mutated = [p[:cut] for p in real[:3] for cut in range(len(p))]
+def mutations(real: list[bytes], cut: int, seed: int) -> tuple[list[bytes], int]:
+    """Every truncation of the first ``cut`` payloads, then 3000 copies of random ones with 1
+    to 3 bytes changed; and how many truncations lead the list."""
+    rng = np.random.default_rng(seed)
+    mutated = [p[:end] for p in real[:cut] for end in range(len(p))]
+    truncations = len(mutated)
     for _ in range(3000):
         payload = bytearray(real[rng.integers(len(real))])
         for _ in range(rng.integers(1, 4)):
             payload[rng.integers(len(payload))] = rng.integers(256)
         mutated.append(bytes(payload))
-    columns = bulk_decode.decode_columns(mutated, "imu")
-    truncations = sum(len(p) for p in real[:3])
-    assert not columns.accepted[:truncations].any()
-    accepted = columns.accepted.tolist()
-    assert 0 < sum(accepted) < len(mutated)
-    for row, payload in enumerate(mutated):
-        want = general_result(payload)
-        if accepted[row]:
-            assert want is not None, payload
-            assert_same_block(columns.block(row, row + 1), want)
+    return mutated, truncations
 
 
 def test_blocks_per_key_join_runs_and_keep_refusals_and_order():
@@ -254,3 +244,103 @@ def test_one_payload_alone_reads_as_in_a_batch_and_all_accepted_says_so(name):
     assert not refused.all_accepted and refused.accepted.tolist() == [False]
     none = bulk_decode.decode_columns([], "imu")
     assert none.all_accepted and len(none.accepted) == 0
+
+
+def block_payloads(capture: str, sizes: tuple[int, ...]) -> list[bytes]:
+    """A real capture's imu samples as acquisition's ``--block`` sends them, in blocks of the
+    sizes given in turn."""
+    samples = [s for batch in MTLogReplay(str(shared_data_path(capture))).batches() for s in batch]
+    imu = [b for s in samples for b in blocks("foot", [s]) if b is not None and b.KIND == "imu"]
+    out, at, k = [], 0, 0
+    while at + sizes[k % len(sizes)] <= len(imu):
+        size = sizes[k % len(sizes)]
+        out.append(messages.encode(messages.concatenate(imu[at : at + size])))
+        at, k = at + size, k + 1
+    return out
+
+
+@pytest.mark.data
+def test_real_multi_sample_payloads_read_a_row_per_sample_as_decode_does():
+    """Blocks of 1 to 5 samples: each payload's rows are its samples, its block is what
+    messages.decode gives, the payload's device is on each of its rows, and ``ends`` marks
+    each payload's last sample. Without ``max_samples`` they stay on the general path."""
+    payloads = block_payloads(CAPTURES[0], (2, 1, 5, 3))[:200]
+    columns = bulk_decode.decode_columns(
+        payloads, "imu", max_samples=DEFAULT_LIMITS.max_block["imu"]
+    )
+    assert columns.all_accepted and columns.accepted.all()
+    sizes = [len(messages.decode(p, "imu")) for p in payloads]
+    assert np.diff(columns.starts).tolist() == sizes
+    for index, payload in enumerate(payloads):
+        rows = columns.rows(index)
+        assert_same_block(columns.block(rows.start, rows.stop), messages.decode(payload, "imu"))
+        assert columns.value("device", rows.stop - 1) == "foot"
+    assert np.flatnonzero(columns.ends).tolist() == (columns.starts[1:] - 1).tolist()
+    _, results = bulk_decode.decode_each(payloads, "imu")
+    assert results == [columns.rows(i) for i in range(len(payloads))]
+    one_each = bulk_decode.decode_columns(payloads, "imu")
+    assert one_each.accepted.tolist() == [size == 1 for size in sizes]
+
+
+def two_samples(**changes) -> bytes:
+    obj = imu_sample(
+        n=2, t_device=[0.5, 0.5025], counter=[7, 8], t_host=[1.7e9, 1.7e9],
+        acc=[[0.1, -0.2, 9.8], [0.2, -0.1, 9.7]], gyr=[[0.01, 0.0, -0.3], [0.0, 0.02, -0.3]],
+    )  # fmt: skip
+    obj.update(changes)
+    return packed(obj)
+
+
+MULTI_REFUSED = {
+    "device time going back": two_samples(t_device=[0.5, 0.49]),
+    "counter repeated": two_samples(counter=[7, 7]),
+    "counter going back": two_samples(counter=[8, 7]),
+    "n of 3 over 2 rows": two_samples(n=3),
+    "columns of different lengths": two_samples(gyr=[[0.0, 0.0, 0.0]]),
+    "more samples than the limit": messages.encode(
+        messages.ImuBlock(
+            device="d1",
+            t_device=np.arange(DEFAULT_LIMITS.max_block["imu"] + 1) * 0.0025,
+            counter=np.arange(DEFAULT_LIMITS.max_block["imu"] + 1),
+            t_host=np.full(DEFAULT_LIMITS.max_block["imu"] + 1, 1.7e9),
+            acc=np.zeros((DEFAULT_LIMITS.max_block["imu"] + 1, 3)),
+            gyr=np.zeros((DEFAULT_LIMITS.max_block["imu"] + 1, 3)),
+        )
+    ),  # fmt: skip
+}
+"""Multi-sample payloads the general path refuses (``limits.check_message`` or decoding)."""
+
+
+@pytest.mark.parametrize("name", sorted(MULTI_REFUSED))
+def test_a_multi_sample_payload_the_general_path_refuses_is_not_read_in_bulk(name):
+    """Refused in bulk, it takes one row, and its neighbours keep theirs."""
+    good = two_samples()
+    most = DEFAULT_LIMITS.max_block["imu"]
+    columns = bulk_decode.decode_columns([good, MULTI_REFUSED[name], good], "imu", most)
+    assert columns.accepted.tolist() == [True, False, True]
+    assert columns.starts.tolist() == [0, 2, 3, 5]
+    assert_same_block(columns.block(3, 5), messages.decode(good, "imu"))
+    assert general_result(MULTI_REFUSED[name]) is None
+    _, results = bulk_decode.decode_each([good, MULTI_REFUSED[name]], "imu")
+    assert results[0] == range(0, 2) and isinstance(results[1], messages.PayloadError)
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("sizes", [(1,), (3, 2)], ids=["one-sample", "multi-sample"])
+def test_every_truncation_and_random_corruption_of_real_payloads(sizes):
+    """Whatever bulk decoding accepts (of one-sample payloads, or of blocks of several samples
+    when asked), the general path accepts with the same values; every cut short payload is
+    refused."""
+    real = block_payloads(CAPTURES[0], sizes)[:20]
+    mutated, truncations = mutations(real, 3, seed=7 + len(sizes))
+    most = 1 if sizes == (1,) else DEFAULT_LIMITS.max_block["imu"]
+    columns = bulk_decode.decode_columns(mutated, "imu", most)
+    assert not columns.accepted[:truncations].any()
+    accepted = columns.accepted.tolist()
+    assert 0 < sum(accepted) < len(mutated)
+    for index, payload in enumerate(mutated):
+        want = general_result(payload)
+        if accepted[index]:
+            assert want is not None, payload
+            rows = columns.rows(index)
+            assert_same_block(columns.block(rows.start, rows.stop), want)

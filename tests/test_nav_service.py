@@ -248,28 +248,33 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
     assert np.linalg.norm(merged.position[-1, :2] - truth.position[-1, :2]) < 0.5
 
 
-def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(router_endpoint):
-    """Samples the imu subscription took off its channel in one batch (16 per device) run
-    through the filters in one bank step, with the same poses (one per 10 ms pose interval,
-    and one at each stance onset) as one device filter given the payloads one by one; the
-    filter ends where a Navigator fed the same samples ends."""
+@pytest.mark.parametrize("width", [1, 3])
+def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(router_endpoint, width):
+    """Payloads of ``width`` samples the imu subscription took off its channel in one batch
+    (16 per device) run through the filters in one bank step (read in bulk, several samples
+    to a payload as acquisition's ``--block`` sends them), with the same poses (one per 10 ms
+    pose interval and one at each stance onset, only after a payload's last sample) as one
+    device filter given the payloads one by one; the filter ends where a Navigator fed the
+    same samples ends."""
     t, acc, gyr = walk_like(4, 400.0)
     poses = Poses()
     one_by_one = DeviceNavigation.alone("r", NavParams())
+    batch = 16 * width
     expected = []
-    for i in range(len(t) - len(t) % 16):
-        rows, _ = one_by_one.run(t[i : i + 1], acc[i : i + 1], gyr[i : i + 1], np.array([i]))
+    for i in range(0, len(t) - len(t) % batch, width):
+        s = slice(i, i + width)
+        rows, _ = one_by_one.run(t[s], acc[s], gyr[s], np.arange(i, i + width))
         expected.extend(rows)
-    assert len(expected) > len(t) // 4
+    assert len(expected) > len(t) // 4 // width
     with ready_navigation(router_endpoint) as service:
         session = service.service.session
         session.declare_subscriber("magstep/dev/*/pose", poses.on_sample)
         alone = Navigator(NavParams(mag=True))
-        batch = 16
         for start in range(0, len(t) - batch + 1, batch):
             for dev in ("foot1", "foot2"):
-                for i in range(start, start + batch):
-                    block = imu_block(t[i : i + 1], acc[i : i + 1], gyr[i : i + 1], i, dev)
+                for i in range(start, start + batch, width):
+                    s = slice(i, i + width)
+                    block = imu_block(t[s], acc[s], gyr[s], i, dev)
                     service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
             service.flush_imu()
             alone.push_columns(t[start : start + batch], acc[start : start + batch],

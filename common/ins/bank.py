@@ -112,17 +112,16 @@ def _pair(XI, field_counter, field, s, c, pair_counts, mag1):
 def step_rows(
     prm: Array, SF: Array, SI: Array, P: Array, M: Array, RING: Array,
     X: Array, XI: Array, field_counter: Array, field: Array, events: Array, setting: Array,
-    slots: Array, t: Array, acc: Array, gyr: Array, counter: Array, poses: bool, block: bool,
+    slots: Array, t: Array, acc: Array, gyr: Array, counter: Array, poses: bool, ends: Array,
     work: Array, mag1: Array, predict_work: Array, predicted: Array,
     pose_rows: Array, pose_slots: Array,
 ) -> tuple[int, int]:  # fmt: skip
     """Run sample k of t (n,) s, acc (n, 3) m/s², gyr (n, 3) rad/s, counter (n,) through the
     filter of slot ``slots[k]``, for every k in order; the causal poses due (when ``poses``)
     go to ``pose_rows`` (at least n rows) with their slots in ``pose_slots``, and ``events``
-    gets the slots' EVENT_ bits. Each sample is a message of its own, or (``block``) all are
-    one message: a pose can be due only after its last sample. Returns the number of poses
-    and of restarts."""
-    last_row = t.shape[0] - 1
+    gets the slots' EVENT_ bits. ``ends[k]`` says whether sample k is the last of its message:
+    a pose can be due only after a message's last sample. Returns the number of poses and of
+    restarts."""
     n_poses = 0
     restarts = 0
     min_interval = setting[SETTING.min_interval_s]
@@ -152,7 +151,7 @@ def step_rows(
             if work[r, K.OUT.heading_update] > 0.5:
                 XI[s, SLOT_INT.heading_update] = 1
         X[s, SLOT.last_t] = tk
-        if poses and not (block and k < last_row) and not tk <= X[s, SLOT.posed_until]:
+        if poses and ends[k] and not tk <= X[s, SLOT.posed_until]:
             due = tk - X[s, SLOT.published_t] >= min_interval - 1e-9
             flagged = XI[s, SLOT_INT.onset] == 1 or XI[s, SLOT_INT.heading_update] == 1
             if (due or flagged) and causal.predict(prm, sf, si, Ps, ring, predict_work, predicted):
@@ -251,18 +250,25 @@ class FilterBank:
         counter: np.ndarray,
         poses: bool = True,
         block: bool = False,
+        ends: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, int]:
         """``step_rows`` over int64 slots (n,) and float64 C-contiguous t (n,), acc and gyr
         (n, 3), int64 counters (n,): the pose rows due (m, N_OUT), their slots (m,), and the
-        number of restarts. The slots' events accumulate in ``events`` until taken."""
+        number of restarts. Each sample is a message of its own, or (``block``) all are one,
+        or ``ends`` (bool (n,)) marks the last sample of each message. The slots' events
+        accumulate in ``events`` until taken."""
         n = t.shape[0]
+        if ends is None:
+            ends = np.ones(n, dtype=np.bool_)
+            if block and n:
+                ends[:-1] = False
         pose_rows = np.empty((n, K.N_OUT))
         pose_slots = np.empty(n, dtype=np.int64)
         with self.lock:
             count, restarts = step_rows(
                 self.prm, self.SF, self.SI, self.P, self.M, self.RING,
                 self.X, self.XI, self.field_counter, self.field, self.events, self.setting,
-                slots, t, acc, gyr, counter, poses, block,
+                slots, t, acc, gyr, counter, poses, ends,
                 self._work, self._mag1, self._predict_work, self._predicted,
                 pose_rows, pose_slots,
             )  # fmt: skip

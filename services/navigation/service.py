@@ -230,7 +230,27 @@ _SNAPSHOT_FIELDS = tuple(
 
 ImuItem = messages.ImuBlock | int
 """What waits to be navigated: a decoded block, or the row of one sample in the flush's bulk
-decode (common.bulk_decode)."""
+decode (common.bulk_decode; a payload's rows wait together, in order)."""
+
+
+def _blocks_of_items(
+    columns: bulk_decode.Columns | None, items: list[ImuItem]
+) -> list[messages.ImuBlock]:
+    """The messages of a device's ``items`` in order: each decoded block, and each payload's
+    rows of the bulk decode ``columns`` as its block."""
+    out: list[messages.ImuBlock] = []
+    ends = columns.ends if columns is not None else None
+    start = -1
+    for item in items:
+        if type(item) is not int:
+            out.append(item)
+            continue
+        if start < 0:
+            start = item
+        if ends[item]:
+            out.append(columns.block(start, item + 1))
+            start = -1
+    return out
 
 
 def _imu_blocks(
@@ -722,26 +742,30 @@ class NavigationService:
         self, by_device: dict[str, list[tuple[str, bytes]]]
     ) -> tuple[bulk_decode.Columns, dict[str, list[ImuItem]]]:
         """The imu payloads of each device, in one bulk pass in device order
-        (common.bulk_decode.decode_each): per device, the row of each payload read there and
+        (common.bulk_decode.decode_each): per device, the rows of each payload read there and
         the decoded block of any other one; one that fails is rejected on its key."""
         entries = [payload for payloads in by_device.values() for _, payload in payloads]
         columns, results = bulk_decode.decode_each(entries, "imu", self.service.limits)
         items: dict[str, list[ImuItem]] = {}
-        row = 0
+        index = 0
         if columns.all_accepted:
+            starts = columns.starts
             for dev, payloads in by_device.items():
-                items[dev] = list(range(row, row + len(payloads)))
-                row += len(payloads)
+                stop = index + len(payloads)
+                items[dev] = list(range(int(starts[index]), int(starts[stop])))
+                index = stop
             return columns, items
         for dev, payloads in by_device.items():
             mine = items[dev] = []
             for key, _ in payloads:
-                result = results[row]
+                result = results[index]
                 if isinstance(result, messages.PayloadError):
                     self.service.reject(key, result)
+                elif type(result) is range:
+                    mine.extend(result)
                 else:
                     mine.append(result)
-                row += 1
+                index += 1
         return columns, items
 
     def _route_arrived(self) -> None:
@@ -770,7 +794,7 @@ class NavigationService:
 
     def _pair_arrived_mag(self) -> None:
         """Hand the corrected fields that came since the last flush to their devices' filters:
-        read in one bulk pass (common.bulk_decode.decode_each), the one-sample payloads in one
+        read in one bulk pass (common.bulk_decode.decode_each), the samples read there in one
         bank call; one that fails is rejected on its key."""
         arrived, self._arrived_mag = self._arrived_mag, []
         if not arrived:
@@ -790,10 +814,10 @@ class NavigationService:
             if entry is None:
                 continue
             navigation = entry[0]
-            if type(result) is int:
+            if type(result) is range:
                 navigation.last_mag_host = now
-                rows.append(result)
-                slots.append(navigation.slot)
+                rows.extend(result)
+                slots.extend([navigation.slot] * len(result))
             else:
                 navigation.add_mag(result)
                 self.service.count("mag_samples", len(result))
@@ -830,8 +854,7 @@ class NavigationService:
                 rows.extend(items)
                 slots.extend([self._entry(dev)[0].slot] * len(items))
                 continue
-            for item in items:
-                block = columns.block(item, item + 1) if type(item) is int else item
+            for block in _blocks_of_items(columns, items):
                 try:
                     self._navigate(dev, block.t_device, block.acc, block.gyr, block.counter)
                 except (messages.PayloadError, ValueError) as exc:
@@ -841,14 +864,22 @@ class NavigationService:
 
     def _step_rows(self, columns: bulk_decode.Columns, rows: list[int], slots: list[int]) -> None:
         """Step the bank over ``rows`` of the bulk decode ``columns`` (a device's in order),
-        each for the filter in ``slots``; publish the poses and states due."""
+        each for the filter in ``slots``, a pose due only after a payload's last sample;
+        publish the poses and states due."""
         samples = [columns.contiguous(name) for name in ("t_device", "acc", "gyr", "counter")]
+        ends = columns.ends
         index = np.array(rows, dtype=np.int64)
         if not (len(index) == len(samples[0]) and bool(np.all(np.diff(index) == 1))):
             samples = [column[index] for column in samples]
+            ends = ends[index]
         t, acc, gyr, counter = samples
         poses, pose_slots, restarts = self.bank.step(
-            np.array(slots, dtype=np.int64), t, acc, gyr, counter.astype(np.int64, copy=False)
+            np.array(slots, dtype=np.int64),
+            t,
+            acc,
+            gyr,
+            counter.astype(np.int64, copy=False),
+            ends=ends,
         )
         self.service.count("imu_samples", len(index))
         self._published(poses, pose_slots, restarts)
