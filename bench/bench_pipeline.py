@@ -36,8 +36,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import cpu_profile  # noqa: E402
 import zenoh  # noqa: E402
-from procstat import cpu_s, thread_cpu_s  # noqa: E402
+from procstat import cpu_s, thread_cpu_s, thread_group  # noqa: E402
 
 from common import bus, keys, messages  # noqa: E402
 from common.calibration import Calibration  # noqa: E402
@@ -60,18 +61,12 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-THREAD_GROUPS = (("rx", "zenoh rx"), ("tx", "zenoh tx"), ("net", "zenoh other"),
-                 ("acc", "zenoh other"), ("app", "zenoh other"))  # fmt: skip
-"""zenoh's runtime threads by the start of their name; every other thread (named after the
-interpreter) runs Python."""
-
-
 def thread_group_cpu_s(pid: int) -> dict[str, float]:
-    """User + system CPU seconds of a process so far by thread group (THREAD_GROUPS, else
-    python); threads that ended are not counted."""
+    """User + system CPU seconds of a process so far by thread group (procstat.thread_group);
+    threads that ended are not counted."""
     groups: dict[str, float] = {}
     for name, spent in thread_cpu_s(pid).items():
-        group = next((g for prefix, g in THREAD_GROUPS if name.startswith(prefix + "-")), "python")
+        group = thread_group(name)
         groups[group] = groups.get(group, 0.0) + spent
     return groups
 
@@ -422,8 +417,10 @@ def run_config(
     recorder: bool,
     fits: bool = True,
     block: int = 1,
+    cpu_profiled: tuple[str, ...] = (),
 ) -> dict:
-    """One (N, K) run; its figures."""
+    """One (N, K) run; its figures; with ``cpu_profiled`` (labels of processes), a CPU
+    profile of each over the window (bench/cpu_profile.py, Linux perf)."""
     folder.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     store = folder / "calibration.sqlite"
@@ -492,10 +489,19 @@ def run_config(
             before = {label: cpu_s(pid) for label, pid in pids.items()}
             threads_before = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_start = time.time()
+            recorders = {
+                label: cpu_profile.record(pids[label], seconds, folder / f"{label}.perf")
+                for label in cpu_profiled
+            }
             time.sleep(seconds)
             after = {label: cpu_s(pid) for label, pid in pids.items()}
             threads_after = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_end = time.time()
+            for recorder in recorders.values():
+                recorder.wait(30)
+            result["cpu_profiles"] = {
+                label: cpu_profile.summary(folder / f"{label}.perf", seconds) for label in recorders
+            }
             publisher.wait(seconds + 120)
             settle_started = time.monotonic()
             final = settled_statuses(session, names)
@@ -661,6 +667,11 @@ def main() -> int:
         help="imu samples per message (acquisition's --block; default 1, as it sends)",
     )  # fmt: skip
     parser.add_argument("--profile-devices", type=int, default=25, help="0: no profile run")
+    parser.add_argument(
+        "--cpu-profile-devices", type=int, default=50,
+        help="N of a run with one instance whose navigation and calibration are CPU-profiled "
+        "by Linux perf (bench/cpu_profile.py; skipped without perf); 0: none",
+    )  # fmt: skip
     parser.add_argument("--handlers-only", action="store_true", help="only the in-process profile")
     parser.add_argument(
         "--recorder", action="store_true",
@@ -743,6 +754,18 @@ def main() -> int:
             print(f"profile run: N={args.profile_devices} K=1, one instance under a stack sampler")
             print_result(result)
             profile_top(folder, 14)
+        if args.cpu_profile_devices and cpu_profile.PERF is None:
+            print("no CPU profile run: perf is not installed (Debian: apt-get install linux-perf)")
+        elif args.cpu_profile_devices:
+            n = args.cpu_profile_devices
+            result = run_config(
+                n, 1, args.seconds, args.rate, Path(tmp) / "cpu", False, args.recorder,
+                block=args.block, cpu_profiled=("navigation-1", "calibration"),
+            )  # fmt: skip
+            print(f"CPU profile run: N={n} K=1, navigation and calibration sampled on CPU by perf")
+            print_result(result)
+            for label, found in result["cpu_profiles"].items():
+                cpu_profile.print_summary(label, found)
     return 0
 
 

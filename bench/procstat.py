@@ -7,6 +7,16 @@ from pathlib import Path
 
 CLOCK_HZ = os.sysconf("SC_CLK_TCK")
 
+THREAD_GROUPS = (("rx", "zenoh rx"), ("tx", "zenoh tx"), ("net", "zenoh other"),
+                 ("acc", "zenoh other"), ("app", "zenoh other"))  # fmt: skip
+"""zenoh's runtime threads by the start of their name; every other thread (named after the
+interpreter) runs Python."""
+
+
+def thread_group(name: str) -> str:
+    """The group of a thread named ``name`` (THREAD_GROUPS, else python)."""
+    return next((g for prefix, g in THREAD_GROUPS if name.startswith(prefix + "-")), "python")
+
 
 def _stat_cpu_s(stat: str) -> float:
     """User + system CPU seconds from the text of a /proc ``stat`` file."""
