@@ -449,11 +449,30 @@ def test_the_recent_raw_readings_are_the_newest_in_order():
     readings = np.arange(3 * (RECENT_RAW + 100), dtype=float).reshape(-1, 3)
     state.keep_raw(readings[:3])
     np.testing.assert_array_equal(state.recent_raw, readings[:3])
-    for row in readings[3:]:
-        state.keep_raw(row[None, :])
+    for i, row in enumerate(readings[3:]):
+        if i % 2:
+            state.keep_raw(row[None, :])
+        else:
+            state.keep_one(row.tolist())
     np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])
     state.keep_raw(readings)
     np.testing.assert_array_equal(state.recent_raw, readings[-RECENT_RAW:])
+
+
+def test_one_reading_corrected_in_floats_is_the_fit_applied():
+    """The per-sample path (Calibration.apply_one, floats) gives what ``apply`` gives on
+    arrays, to rounding, for a fit with hard iron, scale and cross terms."""
+    from common.calibration import Calibration
+    from common.calibration.field import given_field
+
+    rng = np.random.default_rng(3)
+    soft = np.eye(3) + 0.1 * rng.standard_normal((3, 3))
+    cal = Calibration(np.array([0.3, -0.2, 0.05]), soft, given_field(50.0), "test")
+    readings = rng.uniform(-2.0, 2.0, (200, 3))
+    want = cal.apply(readings)
+    got = np.array([cal.apply_one(*row) for row in readings.tolist()])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert all(type(v) is float for v in cal.apply_one(1.0, 2.0, 3.0))
 
 
 def test_one_sample_corrected_payloads_are_the_fit_applied_and_backfilled(

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -72,6 +73,21 @@ class Calibration:
         """Corrected field soft_iron @ (m − hard_iron) for (n, 3) or (3,) readings."""
         mag = np.asarray(mag, dtype=float)
         return (mag - self.hard_iron) @ self.soft_iron.T
+
+    @cached_property
+    def _coefficients(self) -> tuple[float, ...]:
+        return (*self.hard_iron.tolist(), *self.soft_iron.ravel().tolist())
+
+    def apply_one(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """``apply`` of one reading given as three floats, in floats: the per-sample path,
+        without arrays (equal to ``apply`` to rounding)."""
+        bx, by, bz, s00, s01, s02, s10, s11, s12, s20, s21, s22 = self._coefficients
+        dx, dy, dz = x - bx, y - by, z - bz
+        return (
+            s00 * dx + s01 * dy + s02 * dz,
+            s10 * dx + s11 * dy + s12 * dz,
+            s20 * dx + s21 * dy + s22 * dz,
+        )
 
     def as_dict(self) -> dict:
         """JSON-ready mapping (the `magstep calib fit --json` object)."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 
 import msgpack
 import numpy as np
@@ -31,11 +32,13 @@ class CorrectedEncoder:
         self._field = pack("magnetic_field") + b"\x91\x93"
         self._tail = pack("unit") + pack(unit) + pack("calibration_version") + pack(version)
 
-    def encode(self, t_device: float, counter: int, t_host: float, field: np.ndarray) -> bytes:
+    def encode(
+        self, t_device: float, counter: int, t_host: float, field: np.ndarray | Sequence[float]
+    ) -> bytes:
         """The payload of the sample at device time ``t_device`` (s), packet ``counter``, host
-        time ``t_host`` (s, Unix) with corrected ``field`` (3,); what ``messages.encode``
-        refuses (a non-finite value) raises as it does there."""
-        x, y, z = field.tolist()
+        time ``t_host`` (s, Unix) with corrected ``field`` (3,) (an array or three floats); what
+        ``messages.encode`` refuses (a non-finite value) raises as it does there."""
+        x, y, z = field.tolist() if isinstance(field, np.ndarray) else field
         if not math.isfinite(t_device + t_host + x + y + z):
             return messages.encode(
                 messages.MagBlock(

@@ -26,6 +26,7 @@ import datetime as dt
 import json
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -198,6 +199,11 @@ class DeviceState:
         for row in readings[-RECENT_RAW:]:
             ring[self.raw_kept % RECENT_RAW] = row
             self.raw_kept += 1
+
+    def keep_one(self, reading: Sequence[float]) -> None:
+        """``keep_raw`` of one reading given as three floats."""
+        self.raw_ring[self.raw_kept % RECENT_RAW] = reading
+        self.raw_kept += 1
 
     @property
     def recent_raw(self) -> np.ndarray:
@@ -416,15 +422,15 @@ class CalibrationService:
         t_device, counter, t_host = (
             columns.column(name).tolist() for name in ("t_device", "counter", "t_host")
         )
-        readings = columns.column("magnetic_field")
+        readings = columns.column("magnetic_field").tolist()
         for row, (key, device) in enumerate(lone.items()):
             if not accepted[row]:
                 left.append((key, per_key[key][0]))
                 continue
-            reading = readings[row : row + 1]
+            reading = readings[row]
             try:
                 state, _ = self.devices.get(device, DeviceState)
-                state.keep_raw(reading)
+                state.keep_one(reading)
                 self._correct_one(device, state, columns.value("device", row), reading,
                                   t_device[row], counter[row], t_host[row])  # fmt: skip
             except (messages.PayloadError, ValueError) as exc:
@@ -449,19 +455,19 @@ class CalibrationService:
         device: str,
         state: DeviceState,
         named: str,
-        reading: np.ndarray,
+        reading: Sequence[float],
         t_device: float,
         counter: int,
         t_host: float,
     ) -> None:
-        """One raw ``reading`` (1, 3) of ``device`` (its payload's device field ``named``),
-        corrected by the active fit and published as a packed one-sample payload."""
+        """One raw ``reading`` (three floats) of ``device`` (its payload's device field
+        ``named``), corrected by the active fit and published as a packed one-sample payload."""
         fit = self._correction(device, state, 1)
         if fit is None:
             return
-        corrected = fit.calibration.apply(reading)
+        corrected = fit.calibration.apply_one(*reading)
         encoder = state.encoder_for(named, fit.calibration.field.unit, fit.version)
-        state.publisher.put(encoder.encode(t_device, counter, t_host, corrected[0]), counter)
+        state.publisher.put(encoder.encode(t_device, counter, t_host, corrected), counter)
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """A mag/raw block: into the session if one is collecting, corrected if a fit is active."""
@@ -480,7 +486,7 @@ class CalibrationService:
             if session is not None:
                 session.add_mag(block)
         if len(block) == 1:
-            self._correct_one(device, state, block.device, block.magnetic_field,
+            self._correct_one(device, state, block.device, block.magnetic_field[0].tolist(),
                               float(block.t_device[0]), int(block.counter[0]),
                               float(block.t_host[0]))  # fmt: skip
             return
