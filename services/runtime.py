@@ -57,6 +57,9 @@ SWITCH_INTERVAL_S = 0.001
 """The interpreter's thread switch interval in a service (CPython's default is 5 ms): a thread
 coming back from zenoh (a put, a channel's recv) waits at most this long for the GIL while
 another Python thread of the process runs, so a pose is not held 5 ms behind a decode."""
+DECLARED_KEYS_PER_DEVICE = 4
+"""How many keys per ``limits.max_devices`` device a service declares on its session for the
+samples of its wildcard subscriptions (``Service.subscribe``)."""
 SHUTDOWN_GRACE_S = 20.0
 """How long a service stopped by a signal may take to close before it exits regardless."""
 SIGNAL_POLL_S = 0.25
@@ -145,6 +148,7 @@ class Service:
         self._local = threading.local()
         self._thread_counters: list[dict[str, int]] = []
         self._lock = threading.Lock()
+        self._declared_keys: dict[str, Any] = {}
         self._details: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], None]] = []
         self._subscribers: list[
@@ -376,7 +380,7 @@ class Service:
         (see bus.ChannelSubscriber), for handlers that defer work to do it once per batch.
         """
 
-        on_sample, on_error = self._sample_handlers(handler, kind, admit)
+        on_sample, on_error = self._sample_handlers(handler, kind, admit, "*" in key_expr)
         sub = bus.ChannelSubscriber(
             self._require_session(),
             key_expr,
@@ -425,16 +429,22 @@ class Service:
         handler: Callable[[str, Any], None],
         kind: str | None,
         admit: Callable[[str], None] | None,
+        wildcard: bool = False,
     ) -> tuple[Callable[[zenoh.Sample], None], Callable[[zenoh.Sample, BaseException], None]]:
         """The per-sample wrapper of a subscription (limits, decoding, counting) and its error
-        handler (rejections counted and logged at a bounded rate)."""
+        handler (rejections counted and logged at a bounded rate). For a ``wildcard``
+        subscription, each new key is declared on the session (``declare_key``)."""
         expected = None if kind in (None, "any") else kind
         limits = self.limits
+        declared = self._declared_keys
+        most = DECLARED_KEYS_PER_DEVICE * limits.max_devices
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             raw = bus.sample_bytes(sample)
             self.count("received")
+            if wildcard and key not in declared and len(declared) < most:
+                self.declare_key(key)
             if admit is not None:
                 admit(key)
             check_size(expected, len(raw), limits)
@@ -449,6 +459,29 @@ class Service:
             self.reject(str(sample.key_expr), exc)
 
         return on_sample, on_error
+
+    def declare_key(self, key: str) -> None:
+        """Declare ``key`` on the session (``Session.declare_keyexpr``), at most
+        DECLARED_KEYS_PER_DEVICE per ``limits.max_devices`` device: zenoh then routes the
+        samples that come on it to this session's subscribers once, instead of matching each
+        sample's key against every wildcard subscription (in calibration's receive threads
+        that matching took about half their time for mag/raw)."""
+        with self._lock:
+            if key in self._declared_keys or self.session is None:
+                return
+            if len(self._declared_keys) >= DECLARED_KEYS_PER_DEVICE * self.limits.max_devices:
+                return
+            try:
+                self._declared_keys[key] = self.session.declare_keyexpr(key)
+            except zenoh.ZError as exc:
+                self._declared_keys[key] = None
+                self.log.debug("declare_keyexpr failed key=%s error=%s", key, exc)
+
+    @property
+    def declared_keys(self) -> set[str]:
+        """The keys declared by ``declare_key``."""
+        with self._lock:
+            return {key for key, declared in self._declared_keys.items() if declared is not None}
 
     def blocks_of(
         self, arrived: list[tuple[str, bytes]], kind: str

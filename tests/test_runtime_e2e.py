@@ -311,3 +311,37 @@ def test_a_signal_landing_on_a_zenoh_thread_stops_a_waiting_service(tmp_path, se
         stop_process(service)
         stop_process(router)
     assert "signal=SIGTERM stopping" in log.read_text()
+
+
+def test_a_wildcard_subscription_declares_the_keys_it_sees_up_to_its_bound():
+    """Each key a wildcard subscription of a service receives is declared on the service's
+    session (Session.declare_keyexpr), at most DECLARED_KEYS_PER_DEVICE per limits.max_devices
+    device; the samples of keys beyond the bound, and of an exact subscription, still come."""
+    from common.limits import Limits
+    from services.runtime import DECLARED_KEYS_PER_DEVICE, Service
+
+    port = free_port()
+    router_conf = bus.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    conf = bus.make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    got: list[str] = []
+    most = DECLARED_KEYS_PER_DEVICE
+    names = [f"t/d{i}/x" for i in range(most + 3)]
+    with (
+        zenoh.open(router_conf),
+        Service("calibration", config=conf, instance="k", limits=Limits(max_devices=1)) as service,
+    ):
+        service.subscribe("t/*/x", lambda key, raw: got.append(key), kind=None)
+        service.subscribe("t/exact", lambda key, raw: got.append(key), kind=None)
+        with zenoh.open(conf) as source:
+            time.sleep(0.5)
+            publishers = [
+                source.declare_publisher(name, congestion_control=zenoh.CongestionControl.BLOCK)
+                for name in [*names, "t/exact"]
+            ]
+            for _ in range(3):
+                for publisher in publishers:
+                    publisher.put(b"1")
+            assert wait_until(lambda: len(got) == 3 * len(publishers), 10), len(got)
+        declared = service.declared_keys
+    assert len(declared) == most and declared <= set(names)
+    assert sorted(set(got)) == sorted([*names, "t/exact"])
