@@ -149,6 +149,7 @@ class Service:
         self._thread_counters: list[dict[str, int]] = []
         self._lock = threading.Lock()
         self._declared_keys: dict[str, Any] = {}
+        self._declared_keys_most = DECLARED_KEYS_PER_DEVICE * limits.max_devices
         self._details: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], None]] = []
         self._subscribers: list[
@@ -433,18 +434,16 @@ class Service:
     ) -> tuple[Callable[[zenoh.Sample], None], Callable[[zenoh.Sample, BaseException], None]]:
         """The per-sample wrapper of a subscription (limits, decoding, counting) and its error
         handler (rejections counted and logged at a bounded rate). For a ``wildcard``
-        subscription, each new key is declared on the session (``declare_key``)."""
+        subscription, each new key of a sample the handler took is declared on the session
+        (``declare_key``), so a refused sample's key takes none of the bound."""
         expected = None if kind in (None, "any") else kind
         limits = self.limits
-        declared = self._declared_keys
-        most = DECLARED_KEYS_PER_DEVICE * limits.max_devices
+        declared, most = self._declared_keys, self._declared_keys_most
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             raw = bus.sample_bytes(sample)
             self.count("received")
-            if wildcard and key not in declared and len(declared) < most:
-                self.declare_key(key)
             if admit is not None:
                 admit(key)
             check_size(expected, len(raw), limits)
@@ -454,6 +453,8 @@ class Service:
                 message = messages.decode(raw, expected)
                 check_message(message, limits)
             handler(key, message)
+            if wildcard and key not in declared and len(declared) < most:
+                self.declare_key(key)
 
         def on_error(sample: zenoh.Sample, exc: BaseException) -> None:
             self.reject(str(sample.key_expr), exc)
@@ -469,7 +470,7 @@ class Service:
         with self._lock:
             if key in self._declared_keys or self.session is None:
                 return
-            if len(self._declared_keys) >= DECLARED_KEYS_PER_DEVICE * self.limits.max_devices:
+            if len(self._declared_keys) >= self._declared_keys_most:
                 return
             try:
                 self._declared_keys[key] = self.session.declare_keyexpr(key)

@@ -345,3 +345,33 @@ def test_a_wildcard_subscription_declares_the_keys_it_sees_up_to_its_bound():
         declared = service.declared_keys
     assert len(declared) == most and declared <= set(names)
     assert sorted(set(got)) == sorted([*names, "t/exact"])
+
+
+def test_a_wildcard_subscription_declares_no_key_of_a_refused_sample():
+    """A sample refused before its handler takes it (here by ``admit``) is counted as rejected,
+    and its key is not declared: a flood of refused keys takes none of the bound."""
+    from services.runtime import Service
+
+    port = free_port()
+    router_conf = bus.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    conf = bus.make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    got: list[str] = []
+
+    def admit(key: str) -> None:
+        if "/bad/" in key:
+            raise messages.PayloadError("refused for the test")
+
+    with (
+        zenoh.open(router_conf),
+        Service("calibration", config=conf, instance="r") as service,
+    ):
+        service.subscribe("t/*/y", lambda key, raw: got.append(key), kind=None, admit=admit)
+        with zenoh.open(conf) as source:
+            time.sleep(0.5)
+            for name in ("t/bad/y", "t/good/y"):
+                source.declare_publisher(
+                    name, congestion_control=zenoh.CongestionControl.BLOCK
+                ).put(b"1")
+            assert wait_until(lambda: got == ["t/good/y"], 10), got
+            assert wait_until(lambda: service.counters().get("rejected") == 1, 10)
+        assert service.declared_keys == {"t/good/y"}
