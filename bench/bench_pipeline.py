@@ -294,9 +294,9 @@ def handler_profile(n: int, seconds: float, rate: float, entries: int) -> float:
             for i in samples:
                 if mags[i] is not None:
                     for d in range(n):
-                        service.on_mag_payload(mag_keys[d], mags[i][d])
+                        service.on_mag_payloads(mag_keys[d], [mags[i][d]])
                 for d in range(n):
-                    service.on_imu_payload(imu_keys[d], payloads[i][d])
+                    service.on_imu_payloads(imu_keys[d], [payloads[i][d]])
                 service.flush_imu()
 
         return _profiled(feed, count, n, f"navigation handlers in-process, N={n}", entries)

@@ -493,6 +493,35 @@ IDLE_BACKOFF_S = 0.005
 IDLE_BACKOFF_S instead: polling every 0.5 ms costs about 5 % of a core with nothing coming."""
 
 
+def _take_batch(
+    channel: Any,
+    handler: Callable[[list[zenoh.Sample]], None],
+    on_error: Callable[[zenoh.Sample, BaseException], None] | None,
+    most: int,
+) -> int:
+    """Take at most ``most`` samples waiting in ``channel`` and hand them to ``handler`` as one
+    list (through ``on_error`` with the first when it raises); how many were taken."""
+    samples: list[zenoh.Sample] = []
+    try:
+        while len(samples) < most:
+            sample = channel.try_recv()
+            if sample is None:
+                break
+            samples.append(sample)
+    except Exception:  # closed: the subscriber was undeclared
+        pass
+    if not samples:
+        return 0
+    try:
+        handler(samples)
+    except Exception as exc:
+        if on_error is not None:
+            on_error(samples[0], exc)
+        else:
+            log.exception("handler_error key=%s samples=%d", samples[0].key_expr, len(samples))
+    return len(samples)
+
+
 class SubscriberGroup:
     """Subscribers of single keys, declared and undeclared while it runs, whose channels one
     thread takes in turn: one reader for many device keys, so that a process subscribes only to
@@ -501,9 +530,10 @@ class SubscriberGroup:
 
     Each round the thread calls ``prepare()`` (where the owner may add or discard keys), takes
     what waits in every channel (at most ``max_batch`` per key), hands each sample to its
-    handler through ``on_error`` as ChannelSubscriber does, and then calls ``flush()`` when it
-    took any; after an empty round it sleeps IDLE_POLL_S (IDLE_BACKOFF_S once it has been idle
-    for IDLE_BACKOFF_ROUNDS rounds). A FifoChannel holds a publisher back
+    handler through ``on_error`` as ChannelSubscriber does (a member added with ``batched``
+    is handed the list of its key's samples of the round instead, in one call), and then calls
+    ``flush()`` when it took any; after an empty round it sleeps IDLE_POLL_S (IDLE_BACKOFF_S
+    once it has been idle for IDLE_BACKOFF_ROUNDS rounds). A FifoChannel holds a publisher back
     when it is full (BLOCK); a RingChannel drops its oldest instead.
     """
 
@@ -520,8 +550,8 @@ class SubscriberGroup:
         self._prepare = prepare
         self._max_batch = max(1, max_batch)
         self._lock = threading.Lock()
-        self._members: dict[str, tuple[zenoh.Subscriber, Callable, Callable | None]] = {}
-        self._round: tuple[tuple[Any, Callable, Callable | None], ...] = ()
+        self._members: dict[str, tuple[zenoh.Subscriber, Callable, Callable | None, bool]] = {}
+        self._round: tuple[tuple[Any, Callable, Callable | None, bool], ...] = ()
         self._changed = False
         self._closed = threading.Event()
         self._woken = threading.Event()
@@ -534,13 +564,16 @@ class SubscriberGroup:
         handler: Callable[[zenoh.Sample], None],
         channel: Any,
         on_error: Callable[[zenoh.Sample, BaseException], None] | None = None,
+        batched: bool = False,
     ) -> bool:
-        """Subscribe to ``key_expr`` into ``channel``; False when it is already subscribed."""
+        """Subscribe to ``key_expr`` into ``channel``; False when it is already subscribed. A
+        ``batched`` handler takes a round's samples of the key as one list (oldest first, at
+        most ``max_batch``); when it raises, ``on_error`` gets the list's first sample."""
         with self._lock:
             if key_expr in self._members or self._closed.is_set():
                 return False
             subscriber = self._session.declare_subscriber(key_expr, channel)
-            self._members[key_expr] = (subscriber, handler, on_error)
+            self._members[key_expr] = (subscriber, handler, on_error, batched)
             self._changed = True
         self._woken.set()
         return True
@@ -569,12 +602,12 @@ class SubscriberGroup:
         """Make an idle thread run a round (and ``prepare``) now."""
         self._woken.set()
 
-    def _members_now(self) -> tuple[tuple[Any, Callable, Callable | None], ...]:
+    def _members_now(self) -> tuple[tuple[Any, Callable, Callable | None, bool], ...]:
         with self._lock:
             if self._changed:
                 self._round = tuple(
-                    (subscriber.handler, handler, on_error)
-                    for subscriber, handler, on_error in self._members.values()
+                    (subscriber.handler, handler, on_error, batched)
+                    for subscriber, handler, on_error, batched in self._members.values()
                 )
                 self._changed = False
             return self._round
@@ -590,7 +623,10 @@ class SubscriberGroup:
                     log.exception("prepare_error group=%s", self._thread.name)
             members = self._members_now()
             taken = 0
-            for channel, handler, on_error in members:
+            for channel, handler, on_error, batched in members:
+                if batched:
+                    taken += _take_batch(channel, handler, on_error, most)
+                    continue
                 try:
                     sample = channel.try_recv()
                 except Exception:  # closed: the subscriber was undeclared

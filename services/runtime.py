@@ -24,7 +24,7 @@ from typing import Any
 import zenoh
 
 from common import backfill, bulk_decode, bus, keys, messages
-from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
+from common.limits import DEFAULT_LIMITS, LimitExceeded, Limits, check_message, check_size
 
 log = logging.getLogger("magstep.runtime")
 
@@ -413,17 +413,55 @@ class Service:
         kind: str | None = None,
         capacity: int = 4096,
         newest: bool = False,
+        batched: bool = False,
     ) -> bool:
         """Subscribe to ``key_expr`` in ``group``, with the checks and counts of ``subscribe``;
         ``newest`` keeps only the newest ``capacity`` samples (a RingChannel, never holding a
-        publisher back) rather than a FifoChannel. False when it is already followed."""
+        publisher back) rather than a FifoChannel. A ``batched`` handler takes
+        ``(key_expr, payloads)``: the round's payloads of the key, as bytes, oldest first, each
+        within its kind's size limit (``_batch_handlers``); ``kind`` then only names that
+        limit. False when it is already followed."""
         if key_expr in group.keys:
             return False
-        on_sample, on_error = self._sample_handlers(handler, kind, None)
+        if batched:
+            on_sample, on_error = self._batch_handlers(key_expr, handler, kind)
+        else:
+            on_sample, on_error = self._sample_handlers(handler, kind, None)
         channel = (
             zenoh.handlers.RingChannel(capacity) if newest else zenoh.handlers.FifoChannel(capacity)
         )
-        return group.add(key_expr, on_sample, channel, on_error)
+        return group.add(key_expr, on_sample, channel, on_error, batched=batched)
+
+    def _batch_handlers(
+        self, key: str, handler: Callable[[str, list[bytes]], None], kind: str | None
+    ) -> tuple[Callable[[list[zenoh.Sample]], None], Callable[[zenoh.Sample, BaseException], None]]:
+        """The wrapper of a batched member of a SubscriberGroup on the exact ``key``: the
+        samples' payloads counted as received, those larger than ``kind`` may be rejected
+        (check_size), the rest handed to ``handler`` in one call; and its error handler."""
+        expected = None if kind in (None, "any") else kind
+        limits = self.limits
+        largest = limits.payload_limit(expected)
+
+        def on_samples(samples: list[zenoh.Sample]) -> None:
+            payloads = [sample.payload.to_bytes() for sample in samples]
+            self.count("received", len(payloads))
+            if any(len(payload) > largest for payload in payloads):
+                kept = []
+                for payload in payloads:
+                    try:
+                        check_size(expected, len(payload), limits)
+                    except LimitExceeded as exc:
+                        self.reject(key, exc)
+                    else:
+                        kept.append(payload)
+                payloads = kept
+            if payloads:
+                handler(key, payloads)
+
+        def on_error(sample: zenoh.Sample, exc: BaseException) -> None:
+            self.reject(key, exc)
+
+        return on_samples, on_error
 
     def _sample_handlers(
         self,

@@ -275,7 +275,7 @@ def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(rout
                 for i in range(start, start + batch, width):
                     s = slice(i, i + width)
                     block = imu_block(t[s], acc[s], gyr[s], i, dev)
-                    service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
+                    service.on_imu_payloads(f"magstep/dev/{dev}/imu", [messages.encode(block)])
             service.flush_imu()
             alone.push_columns(t[start : start + batch], acc[start : start + batch],
                                gyr[start : start + batch], np.full((batch, 3), np.nan))  # fmt: skip
@@ -319,16 +319,16 @@ def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_th
                     t_host=np.array([1.7e9]), magnetic_field=np.array([[20.0, 0.0, -40.0]]),
                     unit="uT", calibration_version=1,
                 )  # fmt: skip
-                service.on_mag_payload("magstep/dev/foot1/mag/corrected", messages.encode(field))
+                service.on_mag_payloads("magstep/dev/foot1/mag/corrected", [messages.encode(field)])
                 fields += 1
                 if i % 100 == 0:
-                    service.on_mag_payload("magstep/dev/foot1/mag/corrected", bad[0])
+                    service.on_mag_payloads("magstep/dev/foot1/mag/corrected", [bad[0]])
                     rejected += 1
             for dev in ("foot1", "foot2"):
                 block = imu_block(t[s], acc[s], gyr[s], i, dev)
-                service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
+                service.on_imu_payloads(f"magstep/dev/{dev}/imu", [messages.encode(block)])
                 if i % 25 == 0:
-                    service.on_imu_payload(f"magstep/dev/{dev}/imu", bad[i // 25 % len(bad)])
+                    service.on_imu_payloads(f"magstep/dev/{dev}/imu", [bad[i // 25 % len(bad)]])
                     rejected += 1
             sent += width
             alone.push_columns(t[s], acc[s], gyr[s], np.full((width, 3), np.nan))
@@ -360,7 +360,7 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
             s = slice(i, i + 1)
             for dev in ("foot1", "foot2", "intruder"):
                 block = imu_block(t[s], acc[s], gyr[s], i, dev)
-                service.on_imu_payload(f"magstep/dev/{dev}/imu", messages.encode(block))
+                service.on_imu_payloads(f"magstep/dev/{dev}/imu", [messages.encode(block)])
             if i % 50 == 49:
                 service.flush_imu()
         counters = service.service.counters()

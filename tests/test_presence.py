@@ -151,6 +151,55 @@ def test_a_group_takes_a_backlog_in_rounds_of_at_most_max_batch_and_loses_none(r
     assert len(rounds) >= 14
 
 
+def test_a_batched_member_takes_each_rounds_samples_of_its_key_in_one_call(router_endpoint):
+    """A member added with ``batched`` is handed the samples of its key that waited in a round
+    as one list, oldest first, at most ``max_batch`` of them, beside a per-sample member on the
+    same thread; when its handler raises, ``on_error`` gets the list's first sample, and the
+    rounds after carry on."""
+    seen = Seen()
+    lists: list[list[bytes]] = []
+    held = threading.Event()
+
+    def batch(samples: list[zenoh.Sample]) -> None:
+        payloads = [sample.payload.to_bytes() for sample in samples]
+        if not held.is_set():
+            held.set()
+            time.sleep(0.3)  # the channel fills behind the first list
+        if b"raise" in payloads:
+            raise ValueError("a batch that fails")
+        lists.append(payloads)
+
+    with open_session(router_endpoint) as reader, open_session(router_endpoint) as writer:
+        group = bus.SubscriberGroup(reader, seen.flush, name="lists", max_batch=5)
+        try:
+            assert group.add("t/many", batch, zenoh.handlers.FifoChannel(256), seen.on_error,
+                             batched=True)  # fmt: skip
+            group.add("t/one", seen.handler, zenoh.handlers.FifoChannel(256), seen.on_error)
+            publishers = {
+                key: writer.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                for key in ("t/many", "t/one")
+            }
+            assert wait_until(
+                lambda: all(p.matching_status.matching for p in publishers.values()), 10
+            )
+            for i in range(30):
+                publishers["t/many"].put(str(i).encode())
+                publishers["t/one"].put(str(i).encode())
+            assert wait_until(lambda: sum(map(len, lists)) == 30, 10), lists
+            publishers["t/many"].put(b"raise")
+            assert wait_until(lambda: seen.errors, 10)
+            publishers["t/many"].put(b"after")
+            assert wait_until(lambda: lists[-1] == [b"after"], 10), lists
+        finally:
+            group.close()
+    taken = [payload for payloads in lists[:-1] for payload in payloads]
+    assert taken == [str(i).encode() for i in range(30)]
+    assert max(map(len, lists)) == 5 and len(lists) < 30
+    assert seen.errors == [("t/many", "a batch that fails")]
+    assert seen.payloads("t/one") == [str(i).encode() for i in range(30)]
+    assert seen.threads == {"lists"}
+
+
 def test_a_group_runs_prepare_before_each_round_on_its_own_thread(router_endpoint):
     """``prepare`` may add keys (as navigation does when it gains a device); an idle group
     runs it at once when woken."""

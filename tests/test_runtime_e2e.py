@@ -375,3 +375,43 @@ def test_a_wildcard_subscription_declares_no_key_of_a_refused_sample():
             assert wait_until(lambda: got == ["t/good/y"], 10), got
             assert wait_until(lambda: service.counters().get("rejected") == 1, 10)
         assert service.declared_keys == {"t/good/y"}
+
+
+def test_a_batched_follow_hands_over_lists_and_rejects_only_the_oversized_payloads():
+    """``Service.follow(batched=True)`` hands its handler ``(key, payloads)`` for what came on
+    the key in a round; every payload is counted as received, one larger than its kind may be
+    is rejected on its key (check_size) and the others of its round still come, in order."""
+    from common.limits import Limits
+    from services.runtime import Service
+
+    port = free_port()
+    router_conf = bus.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"])
+    conf = bus.make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    limits = Limits()
+    oversized = b"x" * (limits.payload_limit("mag") + 1)
+    got: list[tuple[str, list[bytes]]] = []
+    with (
+        zenoh.open(router_conf),
+        Service("navigation", config=conf, instance="b", limits=limits) as service,
+    ):
+        group = service.subscriber_group(name="batched-follow")
+        assert service.follow(group, "t/dev/mag", lambda k, p: got.append((k, p)), kind="mag",
+                              batched=True)  # fmt: skip
+        assert not service.follow(group, "t/dev/mag", lambda k, p: None, batched=True)
+        with zenoh.open(conf) as source:
+            publisher = source.declare_publisher(
+                "t/dev/mag", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            assert wait_until(lambda: publisher.matching_status.matching, 10)
+            sent = [b"a", b"b", oversized, b"c", *[str(i).encode() for i in range(100)]]
+            for payload in sent:
+                publisher.put(payload)
+            assert wait_until(lambda: sum(len(p) for _, p in got) == len(sent) - 1, 10), got
+            assert wait_until(lambda: service.counters().get("received") == len(sent), 10)
+        counters = service.counters()
+    assert {key for key, _ in got} == {"t/dev/mag"}
+    assert [payload for _, payloads in got for payload in payloads] == [
+        p for p in sent if p != oversized
+    ]
+    assert counters["rejected"] == 1
+    assert service.rejections.totals() == {"payload_too_large": 1}

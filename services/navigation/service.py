@@ -43,7 +43,7 @@ from common.bus import BusSettings, SubscriberGroup
 from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT, SLOT_INT, FilterBank
 from common.ins.filter import Navigator, NavParams
 from common.ins.pose_row import PoseEncoder
-from common.limits import DEFAULT_LIMITS, Limits, check_message, check_size
+from common.limits import DEFAULT_LIMITS, Limits, check_message
 from services.devices import DeviceTable
 from services.membership import LiveInstances, PresentDevices
 from services.navigation.kernel_cache import warm_up
@@ -359,8 +359,8 @@ class NavigationService:
         self._early_samples = 0
         self._ingest = threading.Lock()
         self._pending: dict[str, list[ImuItem]] = {}
-        self._arrived: list[tuple[str, bytes]] = []
-        self._arrived_mag: list[tuple[str, bytes]] = []
+        self._arrived: list[tuple[str, list[bytes]]] = []
+        self._arrived_mag: list[tuple[str, list[bytes]]] = []
         self._columns: bulk_decode.Columns | None = None
         self._key_devices: dict[str, str] = {}
         self.present: set[str] = set()
@@ -444,14 +444,21 @@ class NavigationService:
                 self._give(dev)
             for dev in sorted(owned - self._followed):
                 self.service.follow(
-                    group, keys.imu(ns, dev), self.on_imu_payload, capacity=IMU_CHANNEL_SAMPLES
+                    group,
+                    keys.imu(ns, dev),
+                    self.on_imu_payloads,
+                    kind="imu",
+                    capacity=IMU_CHANNEL_SAMPLES,
+                    batched=True,
                 )
                 self.service.follow(
                     group,
                     keys.mag_corrected(ns, dev),
-                    self.on_mag_payload,
+                    self.on_mag_payloads,
+                    kind="mag",
                     capacity=MAG_RING_SAMPLES,
                     newest=True,
+                    batched=True,
                 )
                 self._followed.add(dev)
             self.service.log.info(
@@ -679,16 +686,21 @@ class NavigationService:
             raise ValueError(f"not a device key: {key}")
         return parsed[0]
 
-    def on_imu_payload(self, key: str, payload: bytes) -> None:
-        """An imu payload: kept for the next flush when the kernel is ready; before, checked
-        and kept in arrival order to be routed when it is."""
-        check_size("imu", len(payload), self.service.limits)
+    def on_imu_payloads(self, key: str, payloads: list[bytes]) -> None:
+        """The imu payloads of one key that came together, oldest first, each within the size
+        limit (as ``Service.follow(batched=True)`` hands them over): kept for the next flush
+        when the kernel is ready; before, each decoded, checked and kept in arrival order to be
+        routed when it is, one that fails rejected on its key."""
         if self.ready.is_set():
-            self._arrived.append((key, payload))
+            self._arrived.append((key, payloads))
             return
-        block = messages.decode(payload, "imu")
-        check_message(block, self.service.limits)
-        self._admit(lambda k, b: self._route_imu(k, payload, b), key, block)
+        for payload in payloads:
+            try:
+                block = messages.decode(payload, "imu")
+                check_message(block, self.service.limits)
+                self._admit(lambda k, b, p=payload: self._route_imu(k, p, b), key, block)
+            except Exception as exc:
+                self.service.reject(key, exc)
 
     def _navigates(self, dev: str, payloads: list[bytes]) -> bool:
         """Whether ``payloads`` of ``dev`` are to be navigated now. A device owned elsewhere
@@ -723,49 +735,49 @@ class NavigationService:
         if self._navigates(dev, [payload]):
             self._pending.setdefault(dev, []).append(block)
 
-    def _key_device(self, key: str) -> str | None:
+    def _key_device(self, key: str, payloads: int = 1) -> str | None:
         """The device of a key (remembered for the keys of up to OWNER_CACHE_PER_DEVICE times
-        ``max_devices`` devices); None, with the payload rejected, for a key of no device."""
+        ``max_devices`` devices); None, with its ``payloads`` rejected, for a key of no
+        device."""
         names = self._key_devices
         dev = names.get(key)
         if dev is None:
             try:
                 dev = self._device_name(key)
             except ValueError as exc:
-                self.service.reject(key, exc)
+                self.service.reject(key, exc, payloads)
                 return None
             if len(names) < OWNER_CACHE_PER_DEVICE * self.service.limits.max_devices:
                 names[key] = dev
         return dev
 
     def _decode_by_device(
-        self, by_device: dict[str, list[tuple[str, bytes]]]
+        self, by_device: dict[str, tuple[str, list[bytes]]]
     ) -> tuple[bulk_decode.Columns, dict[str, list[ImuItem]]]:
-        """The imu payloads of each device, in one bulk pass in device order
-        (common.bulk_decode.decode_each): per device, the rows of each payload read there and
-        the decoded block of any other one; one that fails is rejected on its key."""
-        entries = [payload for payloads in by_device.values() for _, payload in payloads]
+        """The imu payloads of each device (its key and payloads), in one bulk pass in device
+        order (common.bulk_decode.decode_each): per device, the rows of each payload read there
+        and the decoded block of any other one; one that fails is rejected on its key."""
+        entries = [payload for _, payloads in by_device.values() for payload in payloads]
         columns, results = bulk_decode.decode_each(entries, "imu", self.service.limits)
         items: dict[str, list[ImuItem]] = {}
         index = 0
         if columns.all_accepted:
             starts = columns.starts
-            for dev, payloads in by_device.items():
+            for dev, (_, payloads) in by_device.items():
                 stop = index + len(payloads)
                 items[dev] = list(range(int(starts[index]), int(starts[stop])))
                 index = stop
             return columns, items
-        for dev, payloads in by_device.items():
+        for dev, (key, payloads) in by_device.items():
             mine = items[dev] = []
-            for key, _ in payloads:
-                result = results[index]
+            for result in results[index : index + len(payloads)]:
                 if isinstance(result, messages.PayloadError):
                     self.service.reject(key, result)
                 elif type(result) is range:
                     mine.extend(result)
                 else:
                     mine.append(result)
-                index += 1
+            index += len(payloads)
         return columns, items
 
     def _route_arrived(self) -> None:
@@ -774,19 +786,23 @@ class NavigationService:
         queued per device; those of a device beyond ``limits.max_devices`` rejected on their
         keys."""
         arrived, self._arrived = self._arrived, []
-        by_device: dict[str, list[tuple[str, bytes]]] = {}
-        for key, payload in arrived:
-            dev = self._key_device(key)
-            if dev is not None:
-                by_device.setdefault(dev, []).append((key, payload))
-        navigated: dict[str, list[tuple[str, bytes]]] = {}
-        for dev, entries in by_device.items():
+        by_device: dict[str, tuple[str, list[bytes]]] = {}
+        for key, payloads in arrived:
+            dev = self._key_device(key, len(payloads))
+            if dev is None:
+                continue
+            entry = by_device.get(dev)
+            if entry is None:
+                by_device[dev] = (key, payloads)
+            else:
+                by_device[dev] = (key, entry[1] + payloads)
+        navigated: dict[str, tuple[str, list[bytes]]] = {}
+        for dev, (key, payloads) in by_device.items():
             try:
-                if self._navigates(dev, [payload for _, payload in entries]):
-                    navigated[dev] = entries
+                if self._navigates(dev, payloads):
+                    navigated[dev] = (key, payloads)
             except messages.PayloadError as exc:
-                for key, _ in entries:
-                    self.service.reject(key, exc)
+                self.service.reject(key, exc, len(payloads))
         if navigated:
             self._columns, items = self._decode_by_device(navigated)
             for dev, mine in items.items():
@@ -800,27 +816,28 @@ class NavigationService:
         if not arrived:
             return
         columns, results = bulk_decode.decode_each(
-            [payload for _, payload in arrived], "mag", self.service.limits
+            [payload for _, payloads in arrived for payload in payloads], "mag", self.service.limits
         )
         rows: list[int] = []
         slots: list[int] = []
         now = time.monotonic()
-        for (key, _), result in zip(arrived, results, strict=True):
-            if isinstance(result, messages.PayloadError):
-                self.service.reject(key, result)
-                continue
-            dev = self._key_device(key)
+        index = 0
+        for key, payloads in arrived:
+            mine, index = results[index : index + len(payloads)], index + len(payloads)
+            dev = self._key_device(key, len(payloads))
             entry = self.devices.find(dev) if dev is not None else None
-            if entry is None:
-                continue
-            navigation = entry[0]
-            if type(result) is range:
-                navigation.last_mag_host = now
-                rows.extend(result)
-                slots.extend([navigation.slot] * len(result))
-            else:
-                navigation.add_mag(result)
-                self.service.count("mag_samples", len(result))
+            for result in mine:
+                if isinstance(result, messages.PayloadError):
+                    self.service.reject(key, result)
+                elif entry is None:
+                    continue
+                elif type(result) is range:
+                    entry[0].last_mag_host = now
+                    rows.extend(result)
+                    slots.extend([entry[0].slot] * len(result))
+                else:
+                    entry[0].add_mag(result)
+                    self.service.count("mag_samples", len(result))
         if rows:
             index = np.array(rows, dtype=np.int64)
             self.bank.add_fields(
@@ -925,19 +942,23 @@ class NavigationService:
         self.service.count("imu_samples", len(t))
         self._published(rows, np.full(len(rows), device.slot, dtype=np.int64), restarts)
 
-    def on_mag_payload(self, key: str, payload: bytes) -> None:
-        """A corrected magnetometer payload: kept for pairing at the next flush when this
-        instance navigates its device, else dropped undecoded; before the kernel is ready,
-        decoded and kept in arrival order."""
-        check_size("mag", len(payload), self.service.limits)
+    def on_mag_payloads(self, key: str, payloads: list[bytes]) -> None:
+        """The corrected magnetometer payloads of one key that came together, oldest first,
+        each within the size limit: kept for pairing at the next flush when this instance
+        navigates their device, else dropped undecoded; before the kernel is ready, each
+        decoded and kept in arrival order, one that fails rejected on its key."""
         if self.ready.is_set():
-            dev = self._key_device(key)
+            dev = self._key_device(key, len(payloads))
             if dev is not None and self.owner(dev) == self.instance:
-                self._arrived_mag.append((key, payload))
+                self._arrived_mag.append((key, payloads))
             return
-        block = messages.decode(payload, "mag")
-        check_message(block, self.service.limits)
-        self._admit(self.on_mag, key, block)
+        for payload in payloads:
+            try:
+                block = messages.decode(payload, "mag")
+                check_message(block, self.service.limits)
+                self._admit(self.on_mag, key, block)
+            except Exception as exc:
+                self.service.reject(key, exc)
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """Hand the corrected samples to their device's filter."""
