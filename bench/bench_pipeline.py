@@ -4,8 +4,10 @@ recorder, each a process on a loopback router.
 
 Per (N, K) it prints the pose latency (p50/p99, from the publisher's put of a sample to the
 arrival of its pose at a subscriber), the samples lost anywhere (navigation, calibration,
-recorder), how far the publisher fell behind its real-time schedule (back-pressure), and the CPU
-of every process over the measured window. Baselines in the same run: a process that only
+recorder), how far the publisher fell behind its real-time schedule (back-pressure; a late
+publisher puts the samples due by then as one message, as acquisition does with what one serial
+read returns, and the imu samples per message say how often), and the CPU of every process over
+the measured window. Baselines in the same run: a process that only
 receives the same imu stream (the floor of taking it off the bus in Python; measured alone
 before the services start, so that it takes no CPU from them) and the filter kernel alone on
 the same samples; and the wall time of a put beside a busy Python thread under
@@ -370,11 +372,15 @@ def settled_statuses(session: zenoh.Session, names: dict, quiet_s: float = 1.5) 
     return found
 
 
-def sends_between(sent: np.ndarray, start: float, end: float, block: int = 1) -> tuple[int, int]:
+def sends_between(sent: np.ndarray, start: float, end: float) -> tuple[int, int]:
     """The imu and mag/raw messages the publisher put between Unix times ``start`` and ``end``
-    (``sent``: the send time of each device's imu samples; a mag sample every fourth)."""
-    imu = int(np.sum((sent >= start) & (sent <= end))) // max(block, 1)
-    mag = int(np.sum((sent[:, ::4] >= start) & (sent[:, ::4] <= end)))
+    (``sent``: the send time of each device's imu samples, the same for the samples of one
+    message, which start where it changes; a mag sample every fourth)."""
+    within = (sent >= start) & (sent <= end)
+    starts_message = np.ones(sent.shape, dtype=bool)
+    starts_message[:, 1:] = sent[:, 1:] != sent[:, :-1]
+    imu = int(np.sum(within & starts_message))
+    mag = int(np.sum(within[:, ::4]))
     return imu, mag
 
 
@@ -403,7 +409,7 @@ def bus_floor(
         publisher.wait(seconds + 120)
     finally:
         stop(floor)
-    imu, _ = sends_between(np.load(folder / "floor-sent.npy"), start, end, block)
+    imu, _ = sends_between(np.load(folder / "floor-sent.npy"), start, end)
     return used, imu / (end - start)
 
 
@@ -513,7 +519,9 @@ def run_config(
     sent = np.load(folder / "sent.npy")
     result["cpu"] = {label: (after[label] - before[label]) / seconds for label in after}
     result["cpu"][FLOOR_LABEL] = floor_cpu
-    imu_msgs, mag_msgs = sends_between(sent, window_start, window_end, block)
+    imu_msgs, mag_msgs = sends_between(sent, window_start, window_end)
+    window_samples = int(np.sum((sent >= window_start) & (sent <= window_end)))
+    result["samples_per_imu_message"] = window_samples / max(imu_msgs, 1)
     result["budget"] = bus_budget(
         n, k, rate, block,
         publisher_us=1e6 * result["cpu"]["publisher"] * seconds / max(imu_msgs + mag_msgs, 1),
@@ -608,7 +616,8 @@ def print_result(r: dict) -> None:
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
-          f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent")  # fmt: skip
+          f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent; imu samples per "
+          f"message {r['samples_per_imu_message']:.2f}")  # fmt: skip
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())
     print(f"          CPU (% of a core): {cpu}")
     for label, groups in r["threads"].items():
@@ -726,6 +735,10 @@ def main() -> int:
     if args.block > 1:
         print(f"imu in blocks of {args.block} samples, each put when its last sample is due "
               f"(its first waits {1e3 * (args.block - 1) / args.rate:.1f} ms more)")  # fmt: skip
+    print(
+        "a publisher that wakes late puts each device's samples due by then as one message, "
+        "as acquisition sends what one serial read gave it"
+    )
     with tempfile.TemporaryDirectory(prefix="magstep-bench-pipeline-") as tmp:
         for k in instances:
             for n in counts:

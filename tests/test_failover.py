@@ -85,7 +85,7 @@ def check_tracks(fleet, arrivals, sent, moved, event_at):
 
 
 def check_own_share(status: dict[str, dict], fleet: FleetWalk, seconds: float) -> None:
-    """Each instance received about its own devices' imu (one message per sample) and
+    """Each instance received at most its own devices' imu (a message per sample at most) and
     corrected fields, and none of another's."""
     for name, entry in status.items():
         counters = entry["counters"]

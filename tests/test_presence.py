@@ -330,3 +330,61 @@ def test_the_fleet_answers_backfill_in_the_blocks_it_sent(router_endpoint, block
             thread.join(10)
         assert [int(b.counter[-1]) for b in blocks] == ends
         assert all(len(b) == block for b in blocks)
+
+
+def test_a_late_fleet_puts_the_samples_due_as_one_block_and_backfills_it_as_sent(
+    router_endpoint,
+):
+    """A publisher that wakes 60 ms late (at 100 Hz) puts each device's samples due by then
+    as one message, as acquisition sends what one serial read gave it: every sample arrives
+    once and in order, the backlog in one block, each mag sample still alone; the backfill
+    answers the blocks as they were sent."""
+    fleet = FleetWalk(2, 3.0, 100.0)
+    got: dict[str, list[messages.ImuBlock]] = {name: [] for name in fleet.names}
+    mags: list[int] = []
+    stalls = iter([False] * 10 + [True])
+
+    def stop() -> bool:
+        if next(stalls, False):
+            time.sleep(0.06)
+        return False
+
+    def on_imu(sample: zenoh.Sample) -> None:
+        block = messages.decode(sample.payload.to_bytes(), "imu")
+        got[block.device].append(block)
+
+    def on_mag(sample: zenoh.Sample) -> None:
+        block = messages.decode(sample.payload.to_bytes(), "mag")
+        if block.device == fleet.names[0]:
+            mags.extend(block.counter.tolist())
+
+    with (
+        open_session(router_endpoint) as source,
+        open_session(router_endpoint) as reader,
+        open_session(router_endpoint) as asker,
+    ):
+        reader.declare_subscriber("magstep/dev/*/imu", on_imu)
+        reader.declare_subscriber("magstep/dev/*/mag/raw", on_mag)
+        time.sleep(0.5)
+        result: list[np.ndarray] = []
+        thread = threading.Thread(
+            target=lambda: result.append(publish_fleet(source, fleet, "magstep", stop=stop))
+        )
+        thread.start()
+        try:
+            assert wait_until(lambda: sum(map(len, got[fleet.names[1]])) >= 50, 10)
+            key = keys.imu("magstep", fleet.names[0])
+            replies = imu_replies(ask_backfill(asker, key, backfill.range_parameters(0, 40)))
+        finally:
+            thread.join(10)
+    for name in fleet.names:
+        counters = np.concatenate([b.counter for b in got[name]])
+        np.testing.assert_array_equal(counters, np.arange(len(counters)))
+        assert len(counters) == fleet.samples
+        assert max(len(b) for b in got[name]) >= 5
+    assert mags == list(range(0, fleet.samples, fleet.mag_every))
+    sent_blocks = [b for b in got[fleet.names[0]] if b.counter[0] <= 40]
+    assert [b.counter.tolist() for b in replies] == [b.counter.tolist() for b in sent_blocks]
+    sent = result[0]
+    assert np.all(np.isfinite(sent))
+    assert len(np.unique(sent[0])) == len(got[fleet.names[0]])

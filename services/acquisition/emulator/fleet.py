@@ -1,5 +1,7 @@
 """Many pedestrians at once: N simulated foot-mounted MTis, each walking its own rectangle, put
-on the bus as acquisition would (one imu sample per message, mag/raw every ``mag_every``-th).
+on the bus as acquisition would (one imu sample per message, mag/raw every ``mag_every``-th;
+the samples a late publisher finds due at once go as one block, as acquisition sends what one
+serial read gave it).
 
 The samples are computed ahead (common.sim), so publishing costs only the packing and the put;
 the send time of every sample is kept, so a receiver can measure the latency of what it gets.
@@ -17,6 +19,7 @@ import msgpack
 import numpy as np
 
 from common import backfill, keys, messages
+from common.limits import DEFAULT_LIMITS
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, SensorData, simulate
 
@@ -108,10 +111,13 @@ def publish_fleet(
     """Put the fleet's samples on the bus in real time (each tick every device's sample, then
     the magnetometer every ``mag_every``-th), with BLOCK congestion control as acquisition does;
     with ``block`` > 1 the imu samples go as blocks of that many, each put when its last sample
-    is due (acquisition's ``--block``). Like acquisition, each device's imu stream has its
-    presence token and its backfill queryable (``{key}/backfill``, answered with the payloads
-    sent so far, as they were sent). Returns the send time (Unix s) of each device's imu
-    samples, (devices, samples), NaN for those not sent."""
+    is due (acquisition's ``--block``). A publisher that wakes late puts every device's
+    samples due by then as one block (at most ``limits.max_block``), as acquisition publishes
+    all that one read of its serial port returned: the backlog of a stall goes in fewer
+    messages, and nothing waits for a sample not due yet. Like acquisition, each device's imu
+    stream has its presence token and its backfill queryable (``{key}/backfill``, answered
+    with the payloads sent so far, as they were sent). Returns the send time (Unix s) of each
+    device's imu samples, (devices, samples), NaN for those not sent."""
     from common.bus import declare_presence, declare_publisher
 
     count = min(samples or fleet.samples, fleet.samples)
@@ -122,40 +128,47 @@ def publish_fleet(
         declare_publisher(session, keys.device_key(namespace, n, mag_stream)) for n in fleet.names
     ]
     sent = np.full((fleet.devices, count), np.nan)
+    starts = np.full(count, -1, dtype=np.int64)
     backfill_queryable = session.declare_queryable(
         backfill.backfill_key(keys.all_devices(namespace, "imu")),
-        lambda query: _answer_backfill(query, fleet, namespace, sent, block),
+        lambda query: _answer_backfill(query, fleet, namespace, sent, starts),
     )
     presence = [declare_presence(session, key) for key in imu_keys]
     period = 1.0 / fleet.rate_hz
+    most = max(block, DEFAULT_LIMITS.max_block["imu"])
     start = time.monotonic()
+    first = 0
     try:
-        for index in range(count):
-            due = start + index * period
+        while first < count:
+            due = start + (first + block - 1) * period
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
             if stop():
                 break
-            with_mag = index % fleet.mag_every == 0
-            block_done = (index + 1) % block == 0
+            late = int((time.monotonic() - start) / period)
+            last = min(count - 1, first + most - 1, max(first + block - 1, late))
+            starts[last] = first
             for device in range(fleet.devices):
                 now = time.time()
-                if block_done:
-                    imu_pubs[device].put(fleet.imu_payload(device, index, now, block))
-                    sent[device, index - block + 1 : index + 1] = now
-                if with_mag:
+                imu_pubs[device].put(fleet.imu_payload(device, last, now, last - first + 1))
+                sent[device, first : last + 1] = now
+                for index in range(first + (-first) % fleet.mag_every, last + 1, fleet.mag_every):
                     mag_pubs[device].put(fleet.mag_payload(device, index, now, corrected_mag))
+            first = last + 1
     finally:
         for entity in [*presence, backfill_queryable, *imu_pubs, *mag_pubs]:
             entity.undeclare()
     return sent
 
 
-def _answer_backfill(query, fleet: FleetWalk, namespace: str, sent: np.ndarray, block: int) -> None:
+def _answer_backfill(
+    query, fleet: FleetWalk, namespace: str, sent: np.ndarray, starts: np.ndarray
+) -> None:
     """Answer ``{key}/backfill?from=A;to=B`` with the imu payloads already sent whose counters
-    (the sample indices) meet [A, B], each as it was sent; an error reply for a bad range or a
-    device not in the fleet."""
+    (the sample indices) meet [A, B], each as it was sent (``starts[i]``: the first sample of
+    the block that ended at sample i, -1 where none ended); an error reply for a bad range or
+    a device not in the fleet."""
     from common.bus import reply_backfill
 
     with query:
@@ -169,9 +182,10 @@ def _answer_backfill(query, fleet: FleetWalk, namespace: str, sent: np.ndarray, 
 
         def between(first: int, last: int) -> Iterator[bytes]:
             first, last = max(first, 0), min(last, len(times) - 1)
-            for end in range(first // block * block + block - 1, last + block, block):
-                if end >= len(times) or not np.isfinite(times[end]):
+            for end in np.flatnonzero(starts[first:] >= 0) + first:
+                begin = int(starts[end])
+                if begin > last or not np.isfinite(times[end]):
                     return
-                yield fleet.imu_payload(device, end, float(times[end]), block)
+                yield fleet.imu_payload(device, int(end), float(times[end]), int(end) - begin + 1)
 
         reply_backfill(query, between)
