@@ -58,6 +58,14 @@ class DeviceTable(Generic[State]):
             self._seen[name] = time.monotonic()
         return state
 
+    def heard(self, names: list[str]) -> None:
+        """Mark the devices ``names`` that have a state as heard from now (``find`` for many)."""
+        now = time.monotonic()
+        states, seen = self._states, self._seen
+        for name in names:
+            if name in states:
+                seen[name] = now
+
     def pop(self, name: str) -> State | None:
         """Forget ``name`` now; its state, or None."""
         with self._lock:

@@ -248,16 +248,21 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
     assert np.linalg.norm(merged.position[-1, :2] - truth.position[-1, :2]) < 0.5
 
 
-@pytest.mark.parametrize("width", [1, 3])
-def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(router_endpoint, width):
+@pytest.mark.parametrize(("width", "lists"), [(1, "one"), (3, "one"), (1, "each"), (3, "each")])
+def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(
+    router_endpoint, width, lists
+):
     """Payloads of ``width`` samples the imu subscription took off its channel in one batch
     (16 per device) run through the filters in one bank step (read in bulk, several samples
     to a payload as acquisition's ``--block`` sends them), with the same poses (one per 10 ms
     pose interval and one at each stance onset, only after a payload's last sample) as one
     device filter given the payloads one by one; the filter ends where a Navigator fed the
-    same samples ends."""
+    same samples ends. A device's payloads come as one list per flush (``lists="one"``, as
+    the subscription hands them over: the steady path, ``_step_steady``, after the first) or
+    as a list each (the general path)."""
     t, acc, gyr = walk_like(4, 400.0)
     poses = Poses()
+    steady: list[bool] = []
     one_by_one = DeviceNavigation.alone("r", NavParams())
     batch = 16 * width
     expected = []
@@ -270,12 +275,22 @@ def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(rout
         session = service.service.session
         session.declare_subscriber("magstep/dev/*/pose", poses.on_sample)
         alone = Navigator(NavParams(mag=True))
+        step_steady = service._step_steady
+        service._step_steady = lambda arrived: steady.append(step_steady(arrived)) or steady[-1]
         for start in range(0, len(t) - batch + 1, batch):
             for dev in ("foot1", "foot2"):
-                for i in range(start, start + batch, width):
-                    s = slice(i, i + width)
-                    block = imu_block(t[s], acc[s], gyr[s], i, dev)
-                    service.on_imu_payloads(f"magstep/dev/{dev}/imu", [messages.encode(block)])
+                payloads = [
+                    messages.encode(
+                        imu_block(t[i : i + width], acc[i : i + width], gyr[i : i + width], i, dev)
+                    )  # fmt: skip
+                    for i in range(start, start + batch, width)
+                ]
+                key = f"magstep/dev/{dev}/imu"
+                if lists == "one":
+                    service.on_imu_payloads(key, payloads)
+                else:
+                    for payload in payloads:
+                        service.on_imu_payloads(key, [payload])
             service.flush_imu()
             alone.push_columns(t[start : start + batch], acc[start : start + batch],
                                gyr[start : start + batch], np.full((batch, 3), np.nan))  # fmt: skip
@@ -294,6 +309,47 @@ def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(rout
         )
         last = service.devices.find("foot1")[0].navigator.snapshot()
         np.testing.assert_allclose(last["position"], alone.snapshot()["position"], atol=1e-9)
+    if lists == "one":
+        assert steady == [False] + [True] * (len(steady) - 1)
+    else:
+        assert not any(steady)
+
+
+def test_a_device_given_away_leaves_the_steady_path_at_the_next_flush(router_endpoint):
+    """Once another live instance owns a device, the flush after navigates none of its samples:
+    the device is given away (its final state sent), its payloads counted as ``imu_not_owned``,
+    and the device kept here is still navigated, on the steady path again once the given
+    device's samples stop coming."""
+    from common import placement
+
+    t, acc, gyr = walk_like(1, 400.0)
+    with ready_navigation(router_endpoint, instance="here") as service:
+        other = next(f"there{i}" for i in range(100)
+                     if placement.owner("foot1", {"here", f"there{i}"}) == f"there{i}"
+                     and placement.owner("foot2", {"here", f"there{i}"}) == "here")  # fmt: skip
+        steady: list[bool] = []
+        step_steady = service._step_steady
+        service._step_steady = lambda arrived: steady.append(step_steady(arrived)) or steady[-1]
+
+        def flush(start: int, devices: tuple[str, ...] = ("foot1", "foot2")) -> None:
+            for dev in devices:
+                payloads = [messages.encode(imu_block(t[i : i + 1], acc[i : i + 1],
+                                                      gyr[i : i + 1], i, dev))
+                            for i in range(start, start + 8)]  # fmt: skip
+                service.on_imu_payloads(f"magstep/dev/{dev}/imu", payloads)
+            service.flush_imu()
+
+        for start in range(0, 64, 8):
+            flush(start)
+        assert steady[1:] == [True] * 7
+        service.set_instances({"here", other})
+        flush(64)
+        flush(72, ("foot2",))  # its subscription to foot1 dropped
+        counters = service.service.counters()
+    assert steady[-2:] == [False, True]
+    assert counters["imu_not_owned"] == 8 and counters["devices_given"] == 1
+    assert counters["imu_samples"] == 64 * 2 + 16
+    assert "foot1" not in service.devices and "foot2" in service.devices
 
 
 def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_the_rest(

@@ -370,6 +370,7 @@ class NavigationService:
         self._reconcile_due = False
         self.bank = filter_bank(params, limits.max_devices, max_rate_hz, restart_gap_s)
         self._by_slot: dict[int, tuple[DeviceNavigation, Publisher]] = {}
+        self._steady: dict[str, tuple[str, int]] | None = None
         self._flushing = threading.Lock()
 
     # membership ---------------------------------------------------------------------------
@@ -398,6 +399,7 @@ class NavigationService:
                 if after == self.instance and before != self.instance:
                     standby, _ = self.standby.get(device, Standby)
                     standby.gained(now, before if before in self.instances else None)
+        self._steady = None
         self.service.log.info("instances=%s", ",".join(sorted(self.instances)))
         self._reconcile()
 
@@ -477,6 +479,7 @@ class NavigationService:
             navigation = DeviceNavigation(dev, self.bank)
             entry = navigation, self.service.publisher(keys.pose(ns, dev))
             self._by_slot[navigation.slot] = entry
+            self._steady = None
             return entry
 
         (navigation, _), new = self.devices.get(dev, make)
@@ -596,6 +599,7 @@ class NavigationService:
     def _forget(self, navigation: DeviceNavigation) -> None:
         """Free the filter slot of a device no longer navigated here."""
         self._by_slot.pop(navigation.slot, None)
+        self._steady = None
         navigation.release()
 
     def _publish_state(self, navigation: DeviceNavigation, given_to: str | None = None) -> None:
@@ -786,6 +790,8 @@ class NavigationService:
         queued per device; those of a device beyond ``limits.max_devices`` rejected on their
         keys."""
         arrived, self._arrived = self._arrived, []
+        if self._step_steady(arrived):
+            return
         by_device: dict[str, tuple[str, list[bytes]]] = {}
         for key, payloads in arrived:
             dev = self._key_device(key, len(payloads))
@@ -807,6 +813,52 @@ class NavigationService:
             self._columns, items = self._decode_by_device(navigated)
             for dev, mine in items.items():
                 self._pending.setdefault(dev, []).extend(mine)
+
+    def _steady_keys(self) -> dict[str, tuple[str, int]]:
+        """The imu key of each device navigated here whose owner is this instance, with its
+        name and filter slot; made again after any change of the devices or the owners."""
+        steady = self._steady
+        if steady is None:
+            ns = self.service.namespace
+            steady = {
+                keys.imu(ns, name): (name, navigation.slot)
+                for name, (navigation, _) in self.devices.items()
+                if self.owner(name) == self.instance
+            }
+            self._steady = steady
+        return steady
+
+    def _step_steady(self, arrived: list[tuple[str, list[bytes]]]) -> bool:
+        """Navigate a flush of the usual kind in one pass: each key that of a device in
+        ``_steady_keys`` and there once, nothing else waiting, and every payload read in bulk
+        (common.bulk_decode.decode_columns); the same rows, slots and poses as the general
+        path. False, with nothing done, for any other flush, which ``_route_arrived`` routes."""
+        if self._pending or not arrived:
+            return False
+        steady = self._steady_keys()
+        names: list[str] = []
+        slots: list[int] = []
+        counts: list[int] = []
+        payloads: list[bytes] = []
+        for key, mine in arrived:
+            entry = steady.get(key)
+            if entry is None:
+                return False
+            names.append(entry[0])
+            slots.append(entry[1])
+            counts.append(len(mine))
+            payloads += mine
+        if len(set(names)) != len(names):
+            return False
+        columns = bulk_decode.decode_columns(
+            payloads, "imu", self.service.limits.max_block.get("imu", 1)
+        )
+        if not columns.all_accepted:
+            return False
+        self.devices.heard(names)
+        payload_slots = np.repeat(np.array(slots, dtype=np.int64), counts)
+        self._step_rows(columns, None, np.repeat(payload_slots, np.diff(columns.starts)))
+        return True
 
     def _pair_arrived_mag(self) -> None:
         """Hand the corrected fields that came since the last flush to their devices' filters:
@@ -877,28 +929,26 @@ class NavigationService:
                 except (messages.PayloadError, ValueError) as exc:
                     self.service.reject(keys.imu(self.service.namespace, dev), exc)
         if rows:
-            self._step_rows(columns, rows, slots)
+            self._step_rows(columns, rows, np.array(slots, dtype=np.int64))
 
-    def _step_rows(self, columns: bulk_decode.Columns, rows: list[int], slots: list[int]) -> None:
-        """Step the bank over ``rows`` of the bulk decode ``columns`` (a device's in order),
-        each for the filter in ``slots``, a pose due only after a payload's last sample;
-        publish the poses and states due."""
+    def _step_rows(
+        self, columns: bulk_decode.Columns, rows: list[int] | None, slots: np.ndarray
+    ) -> None:
+        """Step the bank over ``rows`` of the bulk decode ``columns`` (every row when None; a
+        device's in order), each for the filter in ``slots`` (int64), a pose due only after a
+        payload's last sample; publish the poses and states due."""
         samples = [columns.contiguous(name) for name in ("t_device", "acc", "gyr", "counter")]
         ends = columns.ends
-        index = np.array(rows, dtype=np.int64)
-        if not (len(index) == len(samples[0]) and bool(np.all(np.diff(index) == 1))):
-            samples = [column[index] for column in samples]
-            ends = ends[index]
+        if rows is not None:
+            index = np.array(rows, dtype=np.int64)
+            if not (len(index) == len(samples[0]) and bool(np.all(np.diff(index) == 1))):
+                samples = [column[index] for column in samples]
+                ends = ends[index]
         t, acc, gyr, counter = samples
         poses, pose_slots, restarts = self.bank.step(
-            np.array(slots, dtype=np.int64),
-            t,
-            acc,
-            gyr,
-            counter.astype(np.int64, copy=False),
-            ends=ends,
+            slots, t, acc, gyr, counter.astype(np.int64, copy=False), ends=ends
         )
-        self.service.count("imu_samples", len(index))
+        self.service.count("imu_samples", len(t))
         self._published(poses, pose_slots, restarts)
 
     def _entry(self, dev: str) -> tuple[DeviceNavigation, Publisher]:
