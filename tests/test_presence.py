@@ -335,11 +335,14 @@ def test_the_fleet_answers_backfill_in_the_blocks_it_sent(router_endpoint, block
 def test_a_late_fleet_puts_the_samples_due_as_one_block_and_backfills_it_as_sent(
     router_endpoint,
 ):
-    """A publisher that wakes 60 ms late (at 100 Hz) puts each device's samples due by then
-    as one message, as acquisition sends what one serial read gave it: every sample arrives
-    once and in order, the backlog in one block, each mag sample still alone; the backfill
-    answers the blocks as they were sent."""
-    fleet = FleetWalk(2, 3.0, 100.0)
+    """A publisher that wakes 60 ms late (at 400 Hz) puts each device's samples due by then
+    as one message, as acquisition sends what one serial read gave it, at most CATCH_UP_S of
+    them (4 samples, so a pose still comes every 10 ms): every sample arrives once and in
+    order, the backlog in blocks, each mag sample still alone; the backfill answers the
+    blocks as they were sent."""
+    from services.acquisition.emulator.fleet import CATCH_UP_S
+
+    fleet = FleetWalk(2, 1.0, 400.0)
     got: dict[str, list[messages.ImuBlock]] = {name: [] for name in fleet.names}
     mags: list[int] = []
     stalls = iter([False] * 10 + [True])
@@ -372,7 +375,7 @@ def test_a_late_fleet_puts_the_samples_due_as_one_block_and_backfills_it_as_sent
         )
         thread.start()
         try:
-            assert wait_until(lambda: sum(map(len, got[fleet.names[1]])) >= 50, 10)
+            assert wait_until(lambda: sum(map(len, got[fleet.names[1]])) >= 100, 10)
             key = keys.imu("magstep", fleet.names[0])
             replies = imu_replies(ask_backfill(asker, key, backfill.range_parameters(0, 40)))
         finally:
@@ -381,7 +384,8 @@ def test_a_late_fleet_puts_the_samples_due_as_one_block_and_backfills_it_as_sent
         counters = np.concatenate([b.counter for b in got[name]])
         np.testing.assert_array_equal(counters, np.arange(len(counters)))
         assert len(counters) == fleet.samples
-        assert max(len(b) for b in got[name]) >= 5
+        assert max(len(b) for b in got[name]) == int(400.0 * CATCH_UP_S)
+        assert sum(len(b) > 1 for b in got[name]) >= 5
     assert mags == list(range(0, fleet.samples, fleet.mag_every))
     sent_blocks = [b for b in got[fleet.names[0]] if b.counter[0] <= 40]
     assert [b.counter.tolist() for b in replies] == [b.counter.tolist() for b in sent_blocks]

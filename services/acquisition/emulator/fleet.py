@@ -24,6 +24,9 @@ from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, SensorData, simulate
 
 FLEET_FIRST_ID = 0x0A000000
+CATCH_UP_S = 0.01
+"""The most device time a late publisher joins into one imu block: navigation's pose interval
+(10 ms), so that a backlog put in blocks still gets a pose for every interval."""
 
 
 def device_names(count: int) -> list[str]:
@@ -112,12 +115,13 @@ def publish_fleet(
     the magnetometer every ``mag_every``-th), with BLOCK congestion control as acquisition does;
     with ``block`` > 1 the imu samples go as blocks of that many, each put when its last sample
     is due (acquisition's ``--block``). A publisher that wakes late puts every device's
-    samples due by then as one block (at most ``limits.max_block``), as acquisition publishes
-    all that one read of its serial port returned: the backlog of a stall goes in fewer
-    messages, and nothing waits for a sample not due yet. Like acquisition, each device's imu
-    stream has its presence token and its backfill queryable (``{key}/backfill``, answered
-    with the payloads sent so far, as they were sent). Returns the send time (Unix s) of each
-    device's imu samples, (devices, samples), NaN for those not sent."""
+    samples due by then as one block (at most CATCH_UP_S of them, or ``block``), as
+    acquisition publishes all that one read of its serial port returned: the backlog of a
+    stall goes in fewer messages, and nothing waits for a sample not due yet. Like
+    acquisition, each device's imu stream has its presence token and its backfill queryable
+    (``{key}/backfill``, answered with the payloads sent so far, as they were sent). Returns
+    the send time (Unix s) of each device's imu samples, (devices, samples), NaN for those not
+    sent."""
     from common.bus import declare_presence, declare_publisher
 
     count = min(samples or fleet.samples, fleet.samples)
@@ -135,7 +139,7 @@ def publish_fleet(
     )
     presence = [declare_presence(session, key) for key in imu_keys]
     period = 1.0 / fleet.rate_hz
-    most = max(block, DEFAULT_LIMITS.max_block["imu"])
+    most = max(block, min(DEFAULT_LIMITS.max_block["imu"], int(fleet.rate_hz * CATCH_UP_S)))
     start = time.monotonic()
     first = 0
     try:
