@@ -533,8 +533,12 @@ class SubscriberGroup:
     handler through ``on_error`` as ChannelSubscriber does (a member added with ``batched``
     is handed the list of its key's samples of the round instead, in one call), and then calls
     ``flush()`` when it took any; after an empty round it sleeps IDLE_POLL_S (IDLE_BACKOFF_S
-    once it has been idle for IDLE_BACKOFF_ROUNDS rounds). A FifoChannel holds a publisher back
-    when it is full (BLOCK); a RingChannel drops its oldest instead.
+    once it has been idle for IDLE_BACKOFF_ROUNDS rounds). With ``min_round_s`` a round that
+    took samples is followed by the next no sooner than that after its start, so that a flush
+    holds what came in that time rather than the one or two samples that came during the last
+    flush (a flush has a cost of its own; a sample waits at most ``min_round_s`` more). A
+    FifoChannel holds a publisher back when it is full (BLOCK); a RingChannel drops its oldest
+    instead.
     """
 
     def __init__(
@@ -544,11 +548,13 @@ class SubscriberGroup:
         prepare: Callable[[], None] | None = None,
         name: str = "sub-group",
         max_batch: int = 256,
+        min_round_s: float = 0.0,
     ) -> None:
         self._session = session
         self._flush = flush
         self._prepare = prepare
         self._max_batch = max(1, max_batch)
+        self._min_round_s = max(0.0, min_round_s)
         self._lock = threading.Lock()
         self._members: dict[str, tuple[zenoh.Subscriber, Callable, Callable | None, bool]] = {}
         self._round: tuple[tuple[Any, Callable, Callable | None, bool], ...] = ()
@@ -614,8 +620,10 @@ class SubscriberGroup:
 
     def _run(self) -> None:
         most = self._max_batch
+        min_round_s = self._min_round_s
         empty_rounds = 0
         while not self._closed.is_set():
+            started = time.monotonic()
             if self._prepare is not None:
                 try:
                     self._prepare()
@@ -651,6 +659,9 @@ class SubscriberGroup:
                         self._flush()
                     except Exception:
                         log.exception("flush_error group=%s", self._thread.name)
+                rest = started + min_round_s - time.monotonic()
+                if rest > 0:
+                    time.sleep(rest)
             elif members:
                 empty_rounds += 1
                 time.sleep(IDLE_POLL_S if empty_rounds < IDLE_BACKOFF_ROUNDS else IDLE_BACKOFF_S)

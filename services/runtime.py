@@ -398,10 +398,13 @@ class Service:
         flush: Callable[[], None] | None = None,
         prepare: Callable[[], None] | None = None,
         name: str = "sub-group",
+        min_round_s: float = 0.0,
     ) -> bus.SubscriberGroup:
         """A bus.SubscriberGroup on this session, closed with the service; its keys are added
         with ``follow``."""
-        group = bus.SubscriberGroup(self._require_session(), flush, prepare, name)
+        group = bus.SubscriberGroup(
+            self._require_session(), flush, prepare, name, min_round_s=min_round_s
+        )
         self._subscribers.append(group)
         return group
 

@@ -200,6 +200,38 @@ def test_a_batched_member_takes_each_rounds_samples_of_its_key_in_one_call(route
     assert seen.threads == {"lists"}
 
 
+def test_a_group_with_a_shortest_round_flushes_no_more_often_and_loses_none(router_endpoint):
+    """With ``min_round_s`` a round that took samples is followed by the next no sooner than
+    that after its start: a stream of a sample a millisecond is flushed in rounds of many
+    samples, no two flushes closer than the shortest round, every sample handled in order."""
+    seen = Seen()
+    flushed: list[float] = []
+
+    def flush() -> None:
+        flushed.append(time.monotonic())
+
+    with open_session(router_endpoint) as reader, open_session(router_endpoint) as writer:
+        group = bus.SubscriberGroup(reader, flush, name="paced", min_round_s=0.05)
+        try:
+            group.add("t/paced", seen.handler, zenoh.handlers.FifoChannel(1024), seen.on_error)
+            publisher = writer.declare_publisher(
+                "t/paced", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            assert wait_until(lambda: publisher.matching_status.matching, 10)
+            started = time.monotonic()
+            for i in range(300):
+                publisher.put(str(i).encode())
+                time.sleep(0.001)
+            assert wait_until(lambda: len(seen.payloads("t/paced")) == 300, 10)
+            elapsed = time.monotonic() - started
+        finally:
+            group.close()
+    assert seen.payloads("t/paced") == [str(i).encode() for i in range(300)]
+    gaps = np.diff(flushed)
+    assert len(flushed) <= elapsed / 0.05 + 2, (len(flushed), elapsed)
+    assert gaps.min() >= 0.05 - 0.002, gaps.min()
+
+
 def test_a_group_runs_prepare_before_each_round_on_its_own_thread(router_endpoint):
     """``prepare`` may add keys (as navigation does when it gains a device); an idle group
     runs it at once when woken."""

@@ -60,6 +60,11 @@ TAKEOVER_WAIT_S = 0.5
 BACKFILL_TIMEOUT_S = 1.0
 NEW_DEVICE_BACKFILL_S = 1.0
 BACKFILL_MARGIN_COUNTS = 8
+ROUND_S = 0.001
+"""The shortest round of the devices' subscription thread that took samples (SubscriberGroup
+``min_round_s``): a flush has a cost of its own, several samples' worth (`bench_pipeline.py
+--handlers-only`, one device against 25), so a flush a millisecond carries what every device
+sent in that time instead of the one or two samples that came during the last flush."""
 IMU_CHANNEL_SAMPLES = 1024
 MAG_RING_SAMPLES = 256
 SERVICE = "navigation"
@@ -1057,7 +1062,10 @@ class NavigationService:
             )
             watcher.start()
             self._group = self.service.subscriber_group(
-                flush=self.flush_imu, prepare=self._follow_owned, name="sub:devices"
+                flush=self.flush_imu,
+                prepare=self._follow_owned,
+                name="sub:devices",
+                min_round_s=ROUND_S,
             )
             present = self._presence = PresentDevices(
                 self.service.session, ns, self.set_present, self.service.limits.max_devices
