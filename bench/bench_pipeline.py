@@ -53,6 +53,11 @@ ROOT = Path(__file__).resolve().parents[1]
 P99_LIMIT_MS = 10.0
 BEHIND_LIMIT_S = 0.05
 WARMUP_S = 2.0
+TAKE_UP_S = 5.0
+"""The most the services may take, after the publisher's first put, to publish a pose of every
+device (a new device is taken up with its last second fetched from the backfill): the walk
+lasts that much longer, and the measured window starts WARMUP_S after the last device's first
+pose."""
 FLOOR_S = 5.0
 FLOOR_LABEL = "bus floor (imu only, measured alone)"
 
@@ -118,13 +123,30 @@ def store_with_fits(path: Path, devices: int) -> None:
 PUBLISHER_LINGER_S = 3.0
 
 
+def started_file(sent: str | Path) -> Path:
+    """The file the publisher writes just before its first put (beside its --sent file)."""
+    return Path(f"{sent}.started")
+
+
+def wait_started(sent: str | Path, process: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    """Wait for the publisher's first put (its start-up, the walks' simulation included, takes
+    seconds on a slow machine); RuntimeError when it exits or does not start."""
+    deadline = time.monotonic() + timeout_s
+    while not started_file(sent).exists():
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError("the publisher did not start")
+        time.sleep(0.05)
+
+
 def publisher_main(args: argparse.Namespace) -> int:
-    """The publisher process: the fleet in real time; writes the send times to --sent. The
-    session stays open PUBLISHER_LINGER_S after the last put: a put returns once its message is
-    queued, and closing the session drops what an overloaded consumer has not taken yet."""
-    fleet = FleetWalk(args.n, args.seconds + WARMUP_S + 1.0, args.rate)
+    """The publisher process: the fleet in real time; writes the send times to --sent (and
+    ``started_file`` before its first put). The session stays open PUBLISHER_LINGER_S after the
+    last put: a put returns once its message is queued, and closing the session drops what an
+    overloaded consumer has not taken yet."""
+    fleet = FleetWalk(args.n, args.seconds + WARMUP_S + TAKE_UP_S + 1.0, args.rate)
     with zenoh.open(bus.make_config(connect=[args.endpoint])) as session:
         time.sleep(0.5)
+        started_file(args.sent).touch()
         sent = publish_fleet(session, fleet, "magstep", block=args.block)
         np.save(args.sent, sent)
         time.sleep(PUBLISHER_LINGER_S)
@@ -402,7 +424,8 @@ def bus_floor(
              "--sent", str(folder / "floor-sent.npy")],
             cwd=ROOT, start_new_session=True,
         )  # fmt: skip
-        time.sleep(0.5 + WARMUP_S)
+        wait_started(folder / "floor-sent.npy", publisher)
+        time.sleep(WARMUP_S)
         before, start = cpu_s(floor.pid), time.time()
         time.sleep(seconds)
         used, end = (cpu_s(floor.pid) - before) / seconds, time.time()
@@ -463,13 +486,16 @@ def run_config(
                                     "--instance", "rec", log=folder / "recorder.log")  # fmt: skip
         names["recorder"] = ("recorder", "rec")
     arrivals: list[tuple[float, bytes]] = []
+    posed: set[str] = set()
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        arrivals.append((time.time(), sample.payload.to_bytes()))
+        posed.add(str(sample.key_expr))
+
     result: dict = {"n": n, "k": k}
     try:
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
-            session.declare_subscriber(
-                "magstep/dev/*/pose",
-                lambda s: arrivals.append((time.time(), s.payload.to_bytes())),
-            )
+            session.declare_subscriber("magstep/dev/*/pose", on_pose)
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
                 found = statuses(session, names)
@@ -490,7 +516,13 @@ def run_config(
                 cwd=ROOT, start_new_session=True,
             )  # fmt: skip
             started = time.monotonic()
-            time.sleep(0.5 + WARMUP_S)
+            wait_started(sent_file, publisher)
+            first_put = time.monotonic()
+            while len(posed) < n and time.monotonic() - first_put < TAKE_UP_S:
+                time.sleep(0.05)
+            result["take_up_s"] = time.monotonic() - first_put
+            result["all_posed"] = len(posed) >= n
+            time.sleep(WARMUP_S)
             pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid}
             before = {label: cpu_s(pid) for label, pid in pids.items()}
             threads_before = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
@@ -521,6 +553,7 @@ def run_config(
     result["cpu"][FLOOR_LABEL] = floor_cpu
     imu_msgs, mag_msgs = sends_between(sent, window_start, window_end)
     window_samples = int(np.sum((sent >= window_start) & (sent <= window_end)))
+    result["walk_ended_in_window"] = bool(np.nanmax(sent) < window_end)
     result["samples_per_imu_message"] = window_samples / max(imu_msgs, 1)
     result["budget"] = bus_budget(
         n, k, rate, block,
@@ -583,6 +616,7 @@ def run_config(
         and result["latency_ms"][1] <= P99_LIMIT_MS
         and all(v == 0 for v in lost.values())
         and behind < BEHIND_LIMIT_S
+        and result["all_posed"]
     )
     return result
 
@@ -617,7 +651,10 @@ def print_result(r: dict) -> None:
           f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent; imu samples per "
-          f"message {r['samples_per_imu_message']:.2f}")  # fmt: skip
+          f"message {r['samples_per_imu_message']:.2f}; every device posed "
+          f"{r['take_up_s']:.1f} s after the first put")  # fmt: skip
+    if r["walk_ended_in_window"]:
+        print("          the walk ended inside the measured window: the figures cover less")
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())
     print(f"          CPU (% of a core): {cpu}")
     for label, groups in r["threads"].items():
