@@ -21,7 +21,6 @@ the two alternated in the same run, and their ratio.
 from __future__ import annotations
 
 import argparse
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
+from bench_pipeline import free_port  # noqa: E402
 
 from common import bus, keys  # noqa: E402
 from common.limits import check_size  # noqa: E402
@@ -40,12 +40,6 @@ from services.runtime import Service  # noqa: E402
 
 WARMUP_S = 1.5
 MODES = ("per sample", "batched")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Reader:

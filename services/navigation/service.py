@@ -438,39 +438,42 @@ class NavigationService:
         if not self._reconcile_due or self._group is None:
             return
         self._reconcile_due = False
-        group, ns = self._group, self.service.namespace
+        group = self._group
         with self._flushing:
             navigated = {name for name, _ in self.devices.items()}
             owned = {d for d in self.present | navigated if self.owner(d) == self.instance}
             for dev in sorted(self._followed - owned):
-                group.discard(keys.imu(ns, dev))
-                group.discard(keys.mag_corrected(ns, dev))
+                for key, *_ in self._device_streams(dev):
+                    group.discard(key)
                 self._followed.discard(dev)
                 self.standby.pop(dev)
             for dev in sorted(navigated - owned):
                 self._give(dev)
             for dev in sorted(owned - self._followed):
-                self.service.follow(
-                    group,
-                    keys.imu(ns, dev),
-                    self.on_imu_payloads,
-                    kind="imu",
-                    capacity=IMU_CHANNEL_SAMPLES,
-                    batched=True,
-                )
-                self.service.follow(
-                    group,
-                    keys.mag_corrected(ns, dev),
-                    self.on_mag_payloads,
-                    kind="mag",
-                    capacity=MAG_RING_SAMPLES,
-                    newest=True,
-                    batched=True,
-                )
+                for key, handler, kind, capacity, newest in self._device_streams(dev):
+                    self.service.follow(
+                        group,
+                        key,
+                        handler,
+                        kind=kind,
+                        capacity=capacity,
+                        newest=newest,
+                        batched=True,
+                    )
                 self._followed.add(dev)
             self.service.log.info(
                 "following devices=%d present=%d", len(self._followed), len(self.present)
             )
+
+    def _device_streams(self, dev: str) -> tuple[tuple[str, Callable, str, int, bool], ...]:
+        """The keys followed for a device this instance owns, each as (key, handler, kind,
+        channel capacity, whether only the newest are kept): its imu, every sample kept, and
+        its corrected field in a ring."""
+        ns = self.service.namespace
+        return (
+            (keys.imu(ns, dev), self.on_imu_payloads, "imu", IMU_CHANNEL_SAMPLES, False),
+            (keys.mag_corrected(ns, dev), self.on_mag_payloads, "mag", MAG_RING_SAMPLES, True),
+        )
 
     # devices ------------------------------------------------------------------------------
     def _take(self, dev: str, standby: Standby | None) -> list[messages.ImuBlock]:
