@@ -22,6 +22,11 @@ BLOCK_SECONDS = 5.0
 """The longest span of samples one block may hold: a replay or a batching acquisition stays well
 under it; one block can therefore never stand for more than a few seconds of walking."""
 
+CATCH_UP_S = 0.01
+"""The most device time a publisher joins into one live imu block when it sends a backlog (what
+one serial read returned after a stall, or what a late fleet finds due): navigation's pose
+interval (10 ms), so that a backlog still gets a pose for every interval."""
+
 
 def _default_max_block() -> dict[str, int]:
     samples = int(MAX_SAMPLE_RATE_HZ * BLOCK_SECONDS)

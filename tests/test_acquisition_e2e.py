@@ -17,6 +17,7 @@ import zenoh
 from conftest import free_port, start_magstep, stop_process, wait_until
 
 from common import bus, keys, messages
+from common.limits import CATCH_UP_S
 from services.acquisition.emulator import MotionSettings, SimulatedMotion
 
 pytestmark = pytest.mark.e2e
@@ -199,6 +200,54 @@ def test_damaged_line_costs_only_damaged_samples(tmp_path, router_endpoint):
         status = wait_until(lambda: query_status(session, "noisy"), 20)
         assert status.counters["bad_frames"] > 0
         assert status.counters["lost_samples"] >= gap
+    finally:
+        session.close()
+        if acquire is not None:
+            stop_process(acquire)
+        stop_process(emulate)
+
+
+def test_backlog_after_a_stall_goes_in_short_blocks(tmp_path, router_endpoint):
+    """A service held still (SIGSTOP) finds the stall's backlog in one serial read; it publishes
+    it as blocks of at most CATCH_UP_S of device time (4 samples at 400 Hz), every sample once
+    and in order, and not as one block with one pose for the whole stall."""
+    link = tmp_path / "mti"
+    path_file = tmp_path / "emulator.path"
+    emulate = start_magstep(
+        "emulate", "--link", str(link), "--path-file", str(path_file),
+        "--scenario", "walk_straight", log_path=tmp_path / "emulate.log",
+    )  # fmt: skip
+    acquire = None
+    session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
+    try:
+        assert wait_until(path_file.exists, 20), (tmp_path / "emulate.log").read_text()
+        collector = Collector()
+        session.declare_subscriber(keys.imu("magstep", DEVICE), collector.on_imu)
+        acquire = start_magstep(
+            "acquire", "--device", f"serial://{link}", "--inertial-rate", "400",
+            "--connect", router_endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
+            "--instance", "stall", log_path=tmp_path / "acquire.log",
+        )  # fmt: skip
+        assert wait_until(lambda: len(collector.counters()) >= 400, 60), (
+            tmp_path / "acquire.log"
+        ).read_text()
+        last_before = int(collector.counters()[-1])
+        os.kill(acquire.pid, signal.SIGSTOP)
+        try:
+            threading.Event().wait(0.5)
+        finally:
+            os.kill(acquire.pid, signal.SIGCONT)
+        assert wait_until(lambda: collector.counters()[-1] > last_before + 800, 30)
+        with collector.lock:
+            imu_blocks = list(collector.imu)
+        counters = np.concatenate([b.counter for b in imu_blocks])
+        assert np.all(np.diff(counters) == 1), "a sample lost or repeated across the stall"
+        most = int(400 * CATCH_UP_S)
+        assert max(len(b.counter) for b in imu_blocks) <= most
+        after = [b for b in imu_blocks if b.counter[-1] > last_before]
+        t_host = np.concatenate([b.t_host for b in after])
+        _, per_read = np.unique(t_host, return_counts=True)
+        assert per_read.max() > 10 * most, "the stall left no backlog to split"
     finally:
         session.close()
         if acquire is not None:

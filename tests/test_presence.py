@@ -372,7 +372,7 @@ def test_a_late_fleet_puts_the_samples_due_as_one_block_and_backfills_it_as_sent
     them (4 samples, so a pose still comes every 10 ms): every sample arrives once and in
     order, the backlog in blocks, each mag sample still alone; the backfill answers the
     blocks as they were sent."""
-    from services.acquisition.emulator.fleet import CATCH_UP_S
+    from common.limits import CATCH_UP_S
 
     fleet = FleetWalk(2, 1.0, 400.0)
     got: dict[str, list[messages.ImuBlock]] = {name: [] for name in fleet.names}

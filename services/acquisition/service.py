@@ -21,6 +21,7 @@ import serial
 
 from common import keys, messages
 from common.bus import BusSettings
+from common.limits import CATCH_UP_S, DEFAULT_LIMITS
 from common.mt import commands, mtdata2, tables
 from common.mt.mtdata2 import MTData2Decoder
 from common.mt.output import default_output
@@ -109,6 +110,29 @@ def _optional_column(
     return np.array(values, dtype=dtype)
 
 
+def backlog_blocks(
+    samples: list[Sample], block: int = 1, span_s: float = CATCH_UP_S
+) -> list[list[Sample]]:
+    """What one serial read returned, as the live blocks to publish: each of at least ``block``
+    samples (but the last), and beyond that spanning less than ``span_s`` of device time, so
+    that the backlog of a stall goes as blocks of CATCH_UP_S and not as one; never more than
+    the largest imu block a service accepts."""
+    most = max(1, DEFAULT_LIMITS.max_block["imu"])
+    out: list[list[Sample]] = []
+    chunk: list[Sample] = []
+    for sample in samples:
+        if chunk and (
+            len(chunk) >= most
+            or (len(chunk) >= block and sample.t_device - chunk[0].t_device >= span_s - 1e-6)
+        ):
+            out.append(chunk)
+            chunk = []
+        chunk.append(sample)
+    if chunk:
+        out.append(chunk)
+    return out
+
+
 def blocks(
     device: str, samples: list[Sample]
 ) -> tuple[messages.ImuBlock | None, messages.MagBlock | None]:
@@ -190,6 +214,10 @@ class Acquisition:
                 self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
         self.service.count("samples", len(samples))
 
+    def _publish_live(self, samples: list[Sample]) -> None:
+        for block in backlog_blocks(samples, self.settings.block):
+            self._publish(block)
+
     def _count_assembler(self, assembler: SampleAssembler, decoder: MTData2Decoder) -> None:
         for counter in self._assembler_counts:
             source = decoder if counter.endswith("_items") else assembler
@@ -262,7 +290,7 @@ class Acquisition:
                         if sample is not None:
                             pending.append(sample)
                     if pending and (len(pending) >= self.settings.block or not frames):
-                        self._publish(pending)
+                        self._publish_live(pending)
                         pending = []
                     self._count_assembler(assembler, decoder)
                     bad = driver.parser.bad_frames
@@ -270,7 +298,7 @@ class Acquisition:
                         self.service.count("bad_frames", bad - bad_frames_before)
                         bad_frames_before = bad
             except (serial.SerialException, OSError, ConnectionError, tables.MTDeviceError) as exc:
-                self._publish(pending)
+                self._publish_live(pending)
                 pending = []
                 self.info["state"] = "disconnected"
                 self.service.count("disconnects" if connected else "failed_connects")
@@ -282,7 +310,7 @@ class Acquisition:
                 bad_frames_before = 0
                 stopping.wait(backoff)
                 backoff = min(backoff * 2, BACKOFF_MAX_S)
-        self._publish(pending)
+        self._publish_live(pending)
         driver.close()
 
     # replay ----------------------------------------------------------------------------

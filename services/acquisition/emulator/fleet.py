@@ -19,14 +19,11 @@ import msgpack
 import numpy as np
 
 from common import backfill, keys, messages
-from common.limits import DEFAULT_LIMITS
+from common.limits import CATCH_UP_S, DEFAULT_LIMITS
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, SensorData, simulate
 
 FLEET_FIRST_ID = 0x0A000000
-CATCH_UP_S = 0.01
-"""The most device time a late publisher joins into one imu block: navigation's pose interval
-(10 ms), so that a backlog put in blocks still gets a pose for every interval."""
 
 
 def device_names(count: int) -> list[str]:
