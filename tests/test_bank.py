@@ -205,3 +205,60 @@ def test_slots_are_bounded_and_a_released_slot_starts_afresh(walks):
     assert b != a
     with pytest.raises(ValueError, match="capacity"):
         bank_of(0)
+
+
+@pytest.fixture(scope="module")
+def magnetic_walk():
+    """A simulated rectangle at 400 Hz with its magnetometer, a field every 4th sample (100 Hz)."""
+    from common.sim.scenarios import walk_rectangle
+    from common.sim.sensors import ImuModel, MagnetometerModel, simulate
+
+    truth = walk_rectangle(10.0, 5.0, laps=2, rate_hz=RATE_HZ)
+    data = simulate(truth, ImuModel.mti_g710(), MagnetometerModel(noise_ut=0.3), seed=5)
+    return data.t, data.acc, data.gyr, data.mag
+
+
+def run_fields_late(walk, late_samples: int) -> FilterBank:
+    """The walk through a bank sample by sample, each field given ``late_samples`` imu samples
+    after its own (0: just before it, as when it comes in time)."""
+    t, acc, gyr, mag = walk
+    bank = bank_of(1)
+    slot = bank.take_slot()
+    fields = list(range(0, len(t) - 64, 4))
+    given = 0
+    for k in range(len(t)):
+        while given < len(fields) and fields[given] + late_samples <= k:
+            c = fields[given]
+            bank.add_fields(one(slot), one(c), mag[c : c + 1])
+            given += 1
+        bank.step(one(slot), t[k : k + 1], acc[k : k + 1], gyr[k : k + 1], one(k))
+    return bank
+
+
+def test_a_field_late_for_its_sample_counts_as_if_it_had_come_in_time(magnetic_walk):
+    """A field that comes after its imu sample, while that sample still waits for its detector
+    window, is given to it: the filter ends exactly where the one given every field in time
+    does. One that comes later still, after its sample ran in a stance still going on, joins
+    that stance's mean field: the heading updates are those of fields in time, give or take a
+    stance, where pairing only from the next sample on (within pair_counts) used none."""
+    in_time = run_fields_late(magnetic_walk, 0)
+    ring_late = run_fields_late(magnetic_walk, 3)
+    stance_late = run_fields_late(magnetic_walk, 60)
+    counters = in_time.navigator(0).counters()
+    assert counters["mag_used"] >= 20 and counters["mag_late"] == 0
+    late = ring_late.navigator(0).counters()
+    assert late["mag_late"] == in_time.XI[0, SLOT_INT.paired] == ring_late.XI[0, SLOT_INT.paired]
+    assert late["mag_late"] > 1000
+    assert {k: v for k, v in late.items() if k != "mag_late"} == {
+        k: v for k, v in counters.items() if k != "mag_late"
+    }
+    np.testing.assert_array_equal(ring_late.SF[0], in_time.SF[0])
+    later = stance_late.navigator(0).counters()
+    assert later["mag_late"] > 1000
+    assert abs(later["mag_used"] - counters["mag_used"]) <= 2
+    yaw = [
+        K.yaw_of_quat(b.SF[0, K.FSTATE.quat : K.FSTATE.quat + 4]) for b in (in_time, stance_late)
+    ]
+    assert abs(np.angle(np.exp(1j * (yaw[1] - yaw[0])))) < np.radians(1.0)
+    position = [b.SF[0, K.FSTATE.pos : K.FSTATE.pos + 2] for b in (in_time, stance_late)]
+    assert np.linalg.norm(position[1] - position[0]) < 0.2

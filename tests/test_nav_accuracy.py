@@ -29,7 +29,8 @@ from common.ins.tuning import (
 )
 from common.io.foot_walks import closed_loops, tracked_walks
 
-pytestmark = pytest.mark.data
+# scoring every candidate on the 25 walks took 300 s of setup on a slow two-core machine
+pytestmark = [pytest.mark.data, pytest.mark.timeout(900)]
 
 HELD_OUT_DAY = "2018-02-22"
 MAX_ARMSE_M = 0.20

@@ -209,7 +209,7 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
                 imu_pub.put(payload)
             n = len(data.t)
             # blocks of 5 at twice the walk's pace, as a live device sends them: a field that
-            # comes after its own imu sample pairs with the next ones
+            # comes after its own imu sample is given to it while it waits for its window
             for i in range(0, n, 5):
                 s = slice(i, i + 5)
                 count = len(data.t[s])

@@ -10,7 +10,9 @@ poses due; its result is that of giving each device its messages one by one.
 
 Per sample (``step_rows``): a device-time jump over ``restart_gap_s`` (or back over 1 s) first
 completes and resets the filter; the sample takes the newest waiting field whose packet counter
-lies within ``pair_counts`` at or before its own (each field used once, older ones dropped);
+lies within ``pair_counts`` at or before its own (each field used once); a field that came after
+its own sample still goes to it while it waits for its detector window, or to the mean field
+of the stance it ran in while that stance goes on (common.ins.kernel.place_late_field);
 it is pushed through the kernel; a pose (common.ins.causal) is due when ``min_interval_s`` of
 device time passed since the last one, or a stance began or a heading update came since, and
 never at or before ``posed_until``. A slot whose filter is aligned and whose state is
@@ -86,14 +88,19 @@ def add_fields(
 
 
 @njit(cache=True, error_model="numpy")
-def _pair(XI, field_counter, field, s, c, pair_counts, mag1):
-    """The field for a sample of counter ``c`` of slot ``s`` into mag1[0] (NaN when none)."""
+def _pair(XI, field_counter, field, s, c, pair_counts, mag1, sf, si, ring):
+    """The field for a sample of counter ``c`` of slot ``s`` into mag1[0] (NaN when none); a
+    waiting field whose own sample was pushed already goes where K.place_late_field puts it."""
     memory = field_counter.shape[1]
     head = XI[s, SLOT_INT.field_head]
     count = XI[s, SLOT_INT.field_count]
     found = -1
     while count > 0 and field_counter[s, head] <= c:
-        if c - field_counter[s, head] <= pair_counts:
+        fc = field_counter[s, head]
+        late = K.place_late_field(sf, si, ring, fc, field[s, head], pair_counts) if fc < c else -1
+        if late == 1:
+            XI[s, SLOT_INT.paired] += 1
+        elif late == -1 and c - fc <= pair_counts:
             found = head
         head = (head + 1) % memory
         count -= 1
@@ -141,8 +148,10 @@ def step_rows(
             X[s, SLOT.state_t] = -math.inf
             events[s] |= EVENT_RESTARTED
             restarts += 1
-        _pair(XI, field_counter, field, s, counter[k], pair_counts, mag1)
-        rows = K.push_sample(prm, sf, si, Ps, Ms, ring, t, acc, gyr, k, mag1, 0, work, 0)
+        _pair(XI, field_counter, field, s, counter[k], pair_counts, mag1, sf, si, ring)
+        rows = K.push_sample(
+            prm, sf, si, Ps, Ms, ring, t, acc, gyr, k, mag1, 0, work, 0, float(counter[k])
+        )
         for r in range(rows):
             stance = work[r, K.OUT.stance] > 0.5
             if stance and XI[s, SLOT_INT.stance] == 0:

@@ -113,6 +113,7 @@ FSTATE = layout(
         ("align_t0", 1),
         ("stance_mag", 3),
         ("stance_mag_n", 1),  # right after stance_mag: both are cleared as one slice
+        ("stance_counter0", 1),  # packet counter of the current stance's first sample (inf: none)
         ("field_ut", 1),
         ("inclination", 1),
         ("field_azimuth", 1),
@@ -152,6 +153,7 @@ ISTATE = layout(
         ("mag_rejected_inclination", 1),
         ("mag_rejected_heading", 1),
         ("mag_invalid", 1),
+        ("mag_late", 1),  # fields used though they came after their imu sample
         ("mounting", 1),  # 1 z up, -1 z down, 0 unknown
         ("heading_from_mag", 1),
         ("non_finite", 1),
@@ -167,7 +169,7 @@ ISTATE = layout(
 RING = layout(
     "Ring",
     (
-        ("t", 1), ("acc", 3), ("gyr", 3), ("mag", 3), ("mag_ok", 1),
+        ("t", 1), ("counter", 1), ("acc", 3), ("gyr", 3), ("mag", 3), ("mag_ok", 1),
         ("statistic", 1), ("raw", 1), ("quiet", 1), ("run_n", 1), ("released", 1),  # detector
     ),
 )  # fmt: skip
@@ -201,6 +203,7 @@ COUNTERS = (
     "received", "duplicates", "repeated_time", "gaps", "lost_samples", "backwards_time",
     "long_gaps", "non_finite", "processed", "steps", "zupt_updates", "mag_used",
     "mag_rejected_magnitude", "mag_rejected_inclination", "mag_rejected_heading", "mag_invalid",
+    "mag_late",
 )  # fmt: skip
 COUNTER_NAMES = {name: getattr(ISTATE, name) for name in COUNTERS}
 
@@ -210,9 +213,7 @@ M_GAIN = 1  # Kalman gain in [:, 0:3]
 M_SMALL = 2  # rotation [0:3, 0:3], skew [3:6, 0:3], S [6:9, 0:3], S⁻¹ [9:12, 0:3], P rows [12:15]
 M_VECTORS = 3  # rows: vectors of the sample step
 N_WORK = 4
-V_FB, V_WB, V_POS, V_VEL, V_Q, V_AN, V_SCRATCH, V_FN, V_RES, V_DX, V_DQ, V_QOUT, V_SAMPLE = range(
-    13
-)
+V_FB, V_WB, V_POS, V_VEL, V_Q, V_AN, V_SCRATCH, V_FN, V_RES, V_DX, V_DQ, V_QOUT = range(12)
 
 
 @njit(cache=True, error_model="numpy")
@@ -226,6 +227,7 @@ def reset(prm: Array, sf: Array, si: Array, P: Array) -> None:
     sf[FSTATE.prev_t] = -np.inf
     sf[FSTATE.threshold] = prm[PARAM.threshold]
     sf[FSTATE.detector_prev_t] = -np.inf
+    sf[FSTATE.stance_counter0] = np.inf
     si[ISTATE.half_window] = int(prm[PARAM.half_window])
     si[ISTATE.look_ahead] = -1
     if prm[PARAM.stance_hold] == 0.0 or prm[PARAM.min_stance_s] <= 0.0:
@@ -687,6 +689,7 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, raw_stance, stance, o
                 sf[FSTATE.stance_mag + i] += sample[RING.mag + i]
             sf[FSTATE.stance_mag_n] += 1.0
         if not prev_stance:
+            sf[FSTATE.stance_counter0] = sample[RING.counter]
             if sf[FSTATE.swing_s] >= prm[PARAM.min_swing_s]:
                 si[ISTATE.steps] += 1
             sf[FSTATE.swing_s] = 0.0
@@ -756,10 +759,7 @@ def _decide_stance(prm, si, ring, W, c):
 def _advance(prm, sf, si, P, M, ring, W, out, row):
     """Filter stage on the next classified sample."""
     c = si[ISTATE.processed]
-    sample = M[M_VECTORS][V_SAMPLE]
-    r = c % W
-    for i in range(N_RING):
-        sample[i] = ring[r, i]
+    sample = ring[c % W]
     stance = _decide_stance(prm, si, ring, W, c)
     raw = sample[RING.raw] > 0.0
     _navigate_sample(prm, sf, si, P, M, sample, sample[RING.statistic], raw, stance, out, row)
@@ -791,10 +791,12 @@ def _drain(prm, sf, si, P, M, ring, W, out, rows, final):
 def push_sample(
     prm: Array, sf: Array, si: Array, P: Array, M: Array, ring: Array,
     t: Array, acc: Array, gyr: Array, k: int, mag: Array, m: int, out: Array, rows: int,
+    counter: float = -1.0,
 ) -> int:  # fmt: skip
     """Consume sample k of t (n,), acc (n,3) m/s², gyr (n,3) rad/s with magnetometer row m of
     mag (NaN: none), writing the rows it completes into ``out`` from row ``rows`` on; returns
-    the rows written so far (``process`` for one sample)."""
+    the rows written so far (``process`` for one sample). ``counter`` is its packet counter,
+    for a field that comes later (``place_late_field``; -1: unknown)."""
     W = ring.shape[0]
     si[ISTATE.received] += 1
     tk = t[k]
@@ -848,6 +850,7 @@ def push_sample(
     sf[FSTATE.last_raw_t] = tk
     r = si[ISTATE.pushed] % W
     ring[r, RING.t] = tk
+    ring[r, RING.counter] = counter
     ok = True
     for i in range(3):
         ring[r, RING.acc + i] = acc[k, i]
@@ -864,6 +867,48 @@ def push_sample(
     if waiting and si[ISTATE.look_ahead] < 0:
         set_stance_hold(prm, si, sf[FSTATE.nominal_dt])
     return _drain(prm, sf, si, P, M, ring, W, out, rows, False)
+
+
+@njit(cache=True, error_model="numpy")
+def place_late_field(
+    sf: Array, si: Array, ring: Array, counter: int, field: Array, pair_counts: int
+) -> int:
+    """A field of packet ``counter`` (field (3,)) that came when imu samples at or after its
+    counter were pushed already: it goes to the first of them (within ``pair_counts``) while
+    that one waits in the ring for its window and has no field, as if it had come in time; when
+    that sample has run in the stance still going on, it joins the stance's mean field (the
+    heading update's measurement: a mean, so the order of its terms does not matter). Returns
+    1 when used, 0 when dropped, -1 when no pushed sample is at or after its counter (it is not
+    late)."""
+    W = ring.shape[0]
+    pushed = si[ISTATE.pushed]
+    if pushed == 0 or ring[(pushed - 1) % W, RING.counter] < counter:
+        return -1
+    for i in range(3):
+        if not math.isfinite(field[i]):
+            return 0
+    processed = si[ISTATE.processed]
+    ran = processed > 0 and ring[(processed - 1) % W, RING.counter] >= counter
+    for j in range(processed, pushed if not ran else processed):
+        r = j % W
+        c = ring[r, RING.counter]
+        if c >= counter:
+            if c - counter > pair_counts or ring[r, RING.mag_ok] > 0.0:
+                return 0
+            for i in range(3):
+                ring[r, RING.mag + i] = field[i]
+            ring[r, RING.mag_ok] = 1.0
+            si[ISTATE.mag_invalid] -= 1
+            si[ISTATE.mag_late] += 1
+            return 1
+    if si[ISTATE.phase] == 2 and si[ISTATE.prev_stance] == 1:
+        if counter >= sf[FSTATE.stance_counter0]:
+            for i in range(3):
+                sf[FSTATE.stance_mag + i] += field[i]
+            sf[FSTATE.stance_mag_n] += 1.0
+            si[ISTATE.mag_late] += 1
+            return 1
+    return 0
 
 
 @njit(cache=True, error_model="numpy")

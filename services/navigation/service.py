@@ -20,8 +20,10 @@ update), the pose of the newest sample goes out at once, the filter's state carr
 samples still waiting for their stance window (common.ins.causal); the stance-corrected state
 is what the next pose starts from. A corrected magnetometer sample is paired with the first imu
 sample at or after its packet counter (within MAG_PAIR_COUNTS), so the magnetometer never holds
-a sample back. A jump of the device clock by more than RESTART_GAP_S (or backwards) restarts
-that device's filter. The filters of all the devices an instance navigates live in one
+a sample back; one that comes after that sample still counts, given to it while it waits for its
+detector window or to the mean field of the stance it ran in (common.ins.kernel
+.place_late_field). A jump of the device clock by more than RESTART_GAP_S (or backwards)
+restarts that device's filter. The filters of all the devices an instance navigates live in one
 common.ins.bank.FilterBank, which runs a flush's samples of every device in one compiled call.
 """
 
