@@ -605,9 +605,17 @@ def run_config(
         else (np.nan, np.nan),
         poses=len(latencies),
         lost=lost,
-        mag_paired=sum(
-            sum(d.get("mag_paired", 0) for d in s.details.get("devices", {}).values()) for s in navs
-        ),
+        **{
+            name: sum(
+                sum(d.get(counter, 0) for d in s.details.get("devices", {}).values()) for s in navs
+            )
+            for name, counter in (
+                ("mag_paired", "mag_paired"),
+                ("mag_late", "mag_late"),
+                ("heading_updates", "mag_used"),
+                ("steps", "steps"),
+            )
+        },  # fmt: skip
         imu_sent=imu_sent,
         folder=folder,
     )
@@ -650,7 +658,9 @@ def print_result(r: dict) -> None:
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
-          f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent; imu samples per "
+          f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
+          f"({r['mag_late']} after their imu sample); heading updates from the magnetometer "
+          f"{r['heading_updates']} in {r['steps']} steps; imu samples per "
           f"message {r['samples_per_imu_message']:.2f}; every device posed "
           f"{r['take_up_s']:.1f} s after the first put")  # fmt: skip
     if r["walk_ended_in_window"]:

@@ -352,6 +352,42 @@ def test_a_device_given_away_leaves_the_steady_path_at_the_next_flush(router_end
     assert "foot1" not in service.devices and "foot2" in service.devices
 
 
+def test_a_device_map_made_while_the_owners_change_is_made_again(router_endpoint):
+    """The steady path's map of keys to slots, made by the flush thread while another thread
+    changes the owners (here: set_instances once it has asked every owner), is not kept: the next
+    flush makes it again from the new owners and navigates nothing of a device given away."""
+    from common import placement
+
+    t, acc, gyr = walk_like(1, 400.0)
+    with ready_navigation(router_endpoint, instance="here") as service:
+        other = next(f"there{i}" for i in range(100)
+                     if placement.owner("foot1", {"here", f"there{i}"}) == f"there{i}"
+                     and placement.owner("foot2", {"here", f"there{i}"}) == "here")  # fmt: skip
+        for i in range(64):
+            for dev in ("foot1", "foot2"):
+                payload = messages.encode(imu_block(t[i : i + 1], acc[i : i + 1],
+                                                    gyr[i : i + 1], i, dev))  # fmt: skip
+                service.on_imu_payloads(f"magstep/dev/{dev}/imu", [payload])
+            service.flush_imu()
+        assert set(service._steady_keys()) == {"magstep/dev/foot1/imu", "magstep/dev/foot2/imu"}
+        service._devices_changed()
+        owner = service.owner
+        asked: list[str] = []
+
+        def owners_change_after_the_last(name: str) -> str | None:
+            found = owner(name)
+            asked.append(name)
+            if len(asked) == 2:
+                service.set_instances({"here", other})
+            return found
+
+        service.owner = owners_change_after_the_last
+        made = service._steady_keys()
+        service.owner = owner
+        assert "magstep/dev/foot1/imu" in made and sorted(asked) == ["foot1", "foot2"]
+        assert set(service._steady_keys()) == {"magstep/dev/foot2/imu"}
+
+
 def test_a_flush_mixing_bad_payloads_and_blocks_rejects_the_bad_and_navigates_the_rest(
     router_endpoint,
 ):

@@ -30,6 +30,7 @@ common.ins.bank.FilterBank, which runs a flush's samples of every device in one 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import threading
 import time
@@ -377,7 +378,9 @@ class NavigationService:
         self._reconcile_due = False
         self.bank = filter_bank(params, limits.max_devices, max_rate_hz, restart_gap_s)
         self._by_slot: dict[int, tuple[DeviceNavigation, Publisher]] = {}
-        self._steady: dict[str, tuple[str, int]] | None = None
+        self._device_changes = itertools.count()
+        self._devices_version = next(self._device_changes)
+        self._steady: tuple[int, dict[str, tuple[str, int]]] | None = None
         self._flushing = threading.Lock()
 
     # membership ---------------------------------------------------------------------------
@@ -406,7 +409,7 @@ class NavigationService:
                 if after == self.instance and before != self.instance:
                     standby, _ = self.standby.get(device, Standby)
                     standby.gained(now, before if before in self.instances else None)
-        self._steady = None
+        self._devices_changed()
         self.service.log.info("instances=%s", ",".join(sorted(self.instances)))
         self._reconcile()
 
@@ -489,7 +492,7 @@ class NavigationService:
             navigation = DeviceNavigation(dev, self.bank)
             entry = navigation, self.service.publisher(keys.pose(ns, dev))
             self._by_slot[navigation.slot] = entry
-            self._steady = None
+            self._devices_changed()
             return entry
 
         (navigation, _), new = self.devices.get(dev, make)
@@ -609,7 +612,7 @@ class NavigationService:
     def _forget(self, navigation: DeviceNavigation) -> None:
         """Free the filter slot of a device no longer navigated here."""
         self._by_slot.pop(navigation.slot, None)
-        self._steady = None
+        self._devices_changed()
         navigation.release()
 
     def _publish_state(self, navigation: DeviceNavigation, given_to: str | None = None) -> None:
@@ -824,18 +827,26 @@ class NavigationService:
             for dev, mine in items.items():
                 self._pending.setdefault(dev, []).extend(mine)
 
+    def _devices_changed(self) -> None:
+        """Mark the devices navigated here or their owners as changed (any thread)."""
+        self._devices_version = next(self._device_changes)
+
     def _steady_keys(self) -> dict[str, tuple[str, int]]:
         """The imu key of each device navigated here whose owner is this instance, with its
-        name and filter slot; made again after any change of the devices or the owners."""
-        steady = self._steady
-        if steady is None:
-            ns = self.service.namespace
-            steady = {
-                keys.imu(ns, name): (name, navigation.slot)
-                for name, (navigation, _) in self.devices.items()
-                if self.owner(name) == self.instance
-            }
-            self._steady = steady
+        name and filter slot; made again after any change of the devices or the owners. A map
+        made while another thread changed them is kept under the version it was made from, so
+        the next flush makes it again."""
+        version = self._devices_version
+        cached = self._steady
+        if cached is not None and cached[0] == version:
+            return cached[1]
+        ns = self.service.namespace
+        steady = {
+            keys.imu(ns, name): (name, navigation.slot)
+            for name, (navigation, _) in self.devices.items()
+            if self.owner(name) == self.instance
+        }
+        self._steady = (version, steady)
         return steady
 
     def _step_steady(self, arrived: list[tuple[str, list[bytes]]]) -> bool:
