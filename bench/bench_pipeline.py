@@ -614,6 +614,7 @@ def run_config(
                 ("mag_late", "mag_late"),
                 ("heading_updates", "mag_used"),
                 ("steps", "steps"),
+                ("heading_refused", "mag_rejected_heading"),
             )
         },  # fmt: skip
         imu_sent=imu_sent,
@@ -660,7 +661,8 @@ def print_result(r: dict) -> None:
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
           f"({r['mag_late']} after their imu sample); heading updates from the magnetometer "
-          f"{r['heading_updates']} in {r['steps']} steps; imu samples per "
+          f"{r['heading_updates']} in {r['steps']} steps ({r['heading_refused']} refused by the "
+          f"heading gate); imu samples per "
           f"message {r['samples_per_imu_message']:.2f}; every device posed "
           f"{r['take_up_s']:.1f} s after the first put")  # fmt: skip
     if r["walk_ended_in_window"]:
