@@ -8,7 +8,7 @@ import pytest
 from test_ins import walk_like
 
 from common.ins import kernel as K
-from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT_INT, FilterBank
+from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT, SLOT_INT, FilterBank
 from common.ins.filter import Navigator, NavParams
 
 RATE_HZ = 400.0
@@ -262,3 +262,39 @@ def test_a_field_late_for_its_sample_counts_as_if_it_had_come_in_time(magnetic_w
     assert abs(np.angle(np.exp(1j * (yaw[1] - yaw[0])))) < np.radians(1.0)
     position = [b.SF[0, K.FSTATE.pos : K.FSTATE.pos + 2] for b in (in_time, stance_late)]
     assert np.linalg.norm(position[1] - position[0]) < 0.2
+
+
+def test_late_fields_count_in_a_stance_taken_over_midway(magnetic_walk):
+    """A filter carried on from another's state in the middle of a stance (a hand-over) adds
+    the late fields of the samples it ran itself to that stance's mean field: the stance ends
+    with a heading update, though every field comes 60 samples late."""
+    t, acc, gyr, mag = magnetic_walk
+    first = bank_of(1)
+    a = first.take_slot()
+    k = 0
+    onsets = 0
+    while onsets < 5 or first.SI[a, K.ISTATE.prev_stance] == 0:
+        stance_before = first.SI[a, K.ISTATE.prev_stance]
+        first.step(one(a), t[k : k + 1], acc[k : k + 1], gyr[k : k + 1], one(k))
+        if stance_before == 0 and first.SI[a, K.ISTATE.prev_stance] == 1:
+            onsets += 1
+        k += 1
+    state = first.navigator(a).snapshot()
+    second = bank_of(1)
+    b = second.take_slot()
+    second.navigator(b).restore(state)
+    second.X[b, SLOT.last_t] = state["t_device"]
+    assert second.SI[b, K.ISTATE.prev_stance] == 1
+    late = 60
+    fields = [c for c in range(k, len(t)) if c % 4 == 0]
+    given = 0
+    while second.SI[b, K.ISTATE.prev_stance] == 1 or second.SI[b, K.ISTATE.processed] < 1:
+        while given < len(fields) and fields[given] + late <= k:
+            c = fields[given]
+            second.add_fields(one(b), one(c), mag[c : c + 1])
+            given += 1
+        second.step(one(b), t[k : k + 1], acc[k : k + 1], gyr[k : k + 1], one(k))
+        k += 1
+    counters = second.navigator(b).counters()
+    assert counters["mag_late"] >= 10
+    assert counters["mag_used"] == 1

@@ -113,7 +113,7 @@ FSTATE = layout(
         ("align_t0", 1),
         ("stance_mag", 3),
         ("stance_mag_n", 1),  # right after stance_mag: both are cleared as one slice
-        ("stance_counter0", 1),  # packet counter of the current stance's first sample (inf: none)
+        ("stance_counter0", 1),  # counter of the current stance's first sample run here (inf: none)
         ("field_ut", 1),
         ("inclination", 1),
         ("field_azimuth", 1),
@@ -688,8 +688,9 @@ def _navigate_sample(prm, sf, si, P, M, sample, statistic, raw_stance, stance, o
             for i in range(3):
                 sf[FSTATE.stance_mag + i] += sample[RING.mag + i]
             sf[FSTATE.stance_mag_n] += 1.0
-        if not prev_stance:
+        if not prev_stance or sf[FSTATE.stance_counter0] == math.inf:
             sf[FSTATE.stance_counter0] = sample[RING.counter]
+        if not prev_stance:
             if sf[FSTATE.swing_s] >= prm[PARAM.min_swing_s]:
                 si[ISTATE.steps] += 1
             sf[FSTATE.swing_s] = 0.0
