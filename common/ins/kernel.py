@@ -890,18 +890,19 @@ def place_late_field(
             return 0
     processed = si[ISTATE.processed]
     ran = processed > 0 and ring[(processed - 1) % W, RING.counter] >= counter
-    for j in range(processed, pushed if not ran else processed):
-        r = j % W
-        c = ring[r, RING.counter]
-        if c >= counter:
-            if c - counter > pair_counts or ring[r, RING.mag_ok] > 0.0:
-                return 0
-            for i in range(3):
-                ring[r, RING.mag + i] = field[i]
-            ring[r, RING.mag_ok] = 1.0
-            si[ISTATE.mag_invalid] -= 1
-            si[ISTATE.mag_late] += 1
-            return 1
+    if not ran:
+        for j in range(processed, pushed):
+            r = j % W
+            c = ring[r, RING.counter]
+            if c >= counter:
+                if c - counter > pair_counts or ring[r, RING.mag_ok] > 0.0:
+                    return 0
+                for i in range(3):
+                    ring[r, RING.mag + i] = field[i]
+                ring[r, RING.mag_ok] = 1.0
+                si[ISTATE.mag_invalid] -= 1
+                si[ISTATE.mag_late] += 1
+                return 1
     if si[ISTATE.phase] == 2 and si[ISTATE.prev_stance] == 1:
         if counter >= sf[FSTATE.stance_counter0]:
             for i in range(3):
