@@ -259,9 +259,16 @@ def test_a_field_late_for_its_sample_counts_as_if_it_had_come_in_time(magnetic_w
     yaw = [
         K.yaw_of_quat(b.SF[0, K.FSTATE.quat : K.FSTATE.quat + 4]) for b in (in_time, stance_late)
     ]
-    assert abs(np.angle(np.exp(1j * (yaw[1] - yaw[0])))) < np.radians(1.0)
+    heading_off = abs(np.angle(np.exp(1j * (yaw[1] - yaw[0]))))
     position = [b.SF[0, K.FSTATE.pos : K.FSTATE.pos + 2] for b in (in_time, stance_late)]
-    assert np.linalg.norm(position[1] - position[0]) < 0.2
+    position_off = np.linalg.norm(position[1] - position[0])
+    print(
+        f"fields 60 samples late: {later['mag_late']} of {in_time.XI[0, SLOT_INT.paired]} used, "
+        f"{later['mag_used']} of {counters['mag_used']} heading updates, end "
+        f"{np.degrees(heading_off):.2f} deg and {1e3 * position_off:.0f} mm from in time"
+    )
+    assert heading_off < np.radians(1.0)
+    assert position_off < 0.2
 
 
 def test_late_fields_count_in_a_stance_taken_over_midway(magnetic_walk):

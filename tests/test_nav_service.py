@@ -315,18 +315,24 @@ def test_payloads_taken_at_once_give_the_poses_of_payloads_given_one_by_one(
         assert not any(steady)
 
 
+def instance_taking(device: str, keeping: str) -> str:
+    """A second instance's name to which placement gives ``device`` from "here", and not
+    ``keeping``."""
+    from common import placement
+
+    return next(f"there{i}" for i in range(100)
+                if placement.owner(device, {"here", f"there{i}"}) == f"there{i}"
+                and placement.owner(keeping, {"here", f"there{i}"}) == "here")  # fmt: skip
+
+
 def test_a_device_given_away_leaves_the_steady_path_at_the_next_flush(router_endpoint):
     """Once another live instance owns a device, the flush after navigates none of its samples:
     the device is given away (its final state sent), its payloads counted as ``imu_not_owned``,
     and the device kept here is still navigated, on the steady path again once the given
     device's samples stop coming."""
-    from common import placement
-
     t, acc, gyr = walk_like(1, 400.0)
     with ready_navigation(router_endpoint, instance="here") as service:
-        other = next(f"there{i}" for i in range(100)
-                     if placement.owner("foot1", {"here", f"there{i}"}) == f"there{i}"
-                     and placement.owner("foot2", {"here", f"there{i}"}) == "here")  # fmt: skip
+        other = instance_taking("foot1", keeping="foot2")
         steady: list[bool] = []
         step_steady = service._step_steady
         service._step_steady = lambda arrived: steady.append(step_steady(arrived)) or steady[-1]
@@ -356,13 +362,9 @@ def test_a_device_map_made_while_the_owners_change_is_made_again(router_endpoint
     """The steady path's map of keys to slots, made by the flush thread while another thread
     changes the owners (here: set_instances once it has asked every owner), is not kept: the next
     flush makes it again from the new owners and navigates nothing of a device given away."""
-    from common import placement
-
     t, acc, gyr = walk_like(1, 400.0)
     with ready_navigation(router_endpoint, instance="here") as service:
-        other = next(f"there{i}" for i in range(100)
-                     if placement.owner("foot1", {"here", f"there{i}"}) == f"there{i}"
-                     and placement.owner("foot2", {"here", f"there{i}"}) == "here")  # fmt: skip
+        other = instance_taking("foot1", keeping="foot2")
         for i in range(64):
             for dev in ("foot1", "foot2"):
                 payload = messages.encode(imu_block(t[i : i + 1], acc[i : i + 1],
