@@ -585,6 +585,12 @@ def run_config(
             latencies.append(arrived - sent[slot[pose.device], i])
     latencies = np.array(latencies) * 1e3
     navs = [s for label, s in final.items() if label.startswith("navigation")]
+
+    def devices_total(counter: str) -> int:
+        return sum(
+            sum(d.get(counter, 0) for d in s.details.get("devices", {}).values()) for s in navs
+        )
+
     navigated = sum(s.counters.get("imu_samples", 0) for s in navs)
     cal = final.get("calibration")
     rec = final.get("recorder")
@@ -605,18 +611,11 @@ def run_config(
         else (np.nan, np.nan),
         poses=len(latencies),
         lost=lost,
-        **{
-            name: sum(
-                sum(d.get(counter, 0) for d in s.details.get("devices", {}).values()) for s in navs
-            )
-            for name, counter in (
-                ("mag_paired", "mag_paired"),
-                ("mag_late", "mag_late"),
-                ("heading_updates", "mag_used"),
-                ("steps", "steps"),
-                ("heading_refused", "mag_rejected_heading"),
-            )
-        },  # fmt: skip
+        mag_paired=devices_total("mag_paired"),
+        mag_late=devices_total("mag_late"),
+        heading_updates=devices_total("mag_used"),
+        steps=devices_total("steps"),
+        heading_refused=devices_total("mag_rejected_heading"),
         imu_sent=imu_sent,
         folder=folder,
     )
