@@ -614,3 +614,46 @@ def test_a_flush_mixing_lone_samples_backlogs_and_refusals_loses_nothing(tmp_pat
     assert counters["corrected_samples"] == 4
     assert counters["raw_without_fit"] == 1
     assert counters["rejected"] == 1
+
+
+def test_a_session_ended_while_the_store_is_searched_for_sessions_to_adopt_stays_ended(
+    tmp_path, router_endpoint
+):
+    """Sessions started and then stopped or cancelled, again and again, while another thread
+    takes up the store's sessions as the periodic task does: no ended session is taken up
+    again, and none is left in the store or the service."""
+    from services.calibration.service import CalibrationService
+
+    service = CalibrationService(
+        str(tmp_path / "calibration.sqlite"), bus.BusSettings(connect=(router_endpoint,))
+    )
+    service.service.start()
+    searching = threading.Event()
+    done = threading.Event()
+
+    def adopt_again_and_again() -> None:
+        while not done.is_set():
+            service.adopt_sessions()
+            searching.set()
+
+    adopter = threading.Thread(target=adopt_again_and_again, daemon=True)
+    adopter.start()
+    try:
+        assert searching.wait(10)
+        for round_ in range(300):
+            service._session_start(DEV, {}, None)
+            if round_ % 2:
+                answer = service._session_cancel(DEV, {}, None)
+            else:
+                answer = service._session_stop(DEV, {}, None)
+                assert answer["result"]["accepted"] is False
+            assert answer["state"] == "idle", (round_, answer)
+        done.set()
+        adopter.join(10)
+        resumed = service.service.counters().get("sessions_resumed", 0)
+        assert resumed == 0, f"{resumed} ended sessions were taken up again"
+        assert service.sessions == {}
+        assert service.store.session_devices() == []
+    finally:
+        done.set()
+        service.service.close()

@@ -236,6 +236,9 @@ class CalibrationService:
         self.store = CalibrationStore(store_path)
         self.lock = threading.Lock()
         self.sessions: dict[str, Session] = {}
+        # A session enters or leaves `sessions` together with its rows in the store, so that
+        # adoption never takes up a session that a stop or cancel is ending.
+        self.session_changes = threading.RLock()
         self.active: dict[str, StoredFit | None] = {}
         self.announced: dict[str, int] = {}
         self.last_result: dict[str, dict] = {}
@@ -279,14 +282,15 @@ class CalibrationService:
 
     def give_session(self, device: str) -> None:
         """Write a session's unsaved samples to the store and stop collecting it here."""
-        with self.lock:
-            session = self.sessions.pop(device, None)
-        if session is None:
-            return
-        self._follow_imu(device, False)
-        blocks = session.take_unsaved()
-        if blocks:
-            self.store.append_session_samples(device, blocks)
+        with self.session_changes:
+            with self.lock:
+                session = self.sessions.pop(device, None)
+            if session is None:
+                return
+            blocks = session.take_unsaved()
+            if blocks:
+                self.store.append_session_samples(device, blocks)
+            self._follow_imu(device, False)
         self.service.count("sessions_given")
         self.service.log.info("session_given device=%s samples=%d", device, session.count)
 
@@ -296,13 +300,14 @@ class CalibrationService:
         if time.monotonic() < self._adopt_at:
             return
         for device in self.store.session_devices():
-            with self.lock:
-                held = device in self.sessions
-            if held or not self.owns(device):
-                continue
-            stored = self.store.session(device)
-            if stored is not None:
-                self._resume(stored)
+            with self.session_changes:
+                with self.lock:
+                    held = device in self.sessions
+                if held or not self.owns(device):
+                    continue
+                stored = self.store.session(device)
+                if stored is not None:
+                    self._resume(stored)
 
     # active fits ------------------------------------------------------------------------------
     def _refresh_if_store_changed(self) -> None:
@@ -645,10 +650,11 @@ class CalibrationService:
         field_spec = field_from_params(params, self.default_field)
         kept = {k: v for k, v in params.items() if k != "action"}
         session = Session(started=time.time(), method=method, field=field_spec, params=kept)
-        self.store.save_session(device, session.started, method, kept)
-        with self.lock:
-            self.sessions[device] = session
-        self._follow_imu(device, True)
+        with self.session_changes:
+            self.store.save_session(device, session.started, method, kept)
+            with self.lock:
+                self.sessions[device] = session
+            self._follow_imu(device, True)
         self.service.log.info("session_started device=%s method=%s", device, method)
         return self._status_of(device)
 
@@ -656,19 +662,21 @@ class CalibrationService:
         return self._status_of(device)
 
     def _session_cancel(self, device: str, _params: dict, _query) -> dict:
-        with self.lock:
-            self.sessions.pop(device, None)
-        self._follow_imu(device, False)
-        self.store.delete_session(device)
+        with self.session_changes:
+            with self.lock:
+                self.sessions.pop(device, None)
+            self.store.delete_session(device)
+            self._follow_imu(device, False)
         return self._status_of(device)
 
     def _session_stop(self, device: str, _params: dict, _query) -> dict:
-        with self.lock:
-            session = self.sessions.pop(device, None)
-        if session is None:
-            raise ValueError(f"device {device} has no calibration session; start one first")
-        self._follow_imu(device, False)
-        self.store.delete_session(device)
+        with self.session_changes:
+            with self.lock:
+                session = self.sessions.pop(device, None)
+            if session is None:
+                raise ValueError(f"device {device} has no calibration session; start one first")
+            self.store.delete_session(device)
+            self._follow_imu(device, False)
         mag, acc = session.samples()
         try:
             cal = calibrate(mag, acc, session.field, method=session.method)
@@ -687,11 +695,12 @@ class CalibrationService:
 
     def save_sessions(self) -> None:
         """Write the samples sessions collected since the last call into the store."""
-        with self.lock:
-            pending = [(d, s.take_unsaved()) for d, s in self.sessions.items()]
-        for device, blocks in pending:
-            if blocks:
-                self.store.append_session_samples(device, blocks)
+        with self.session_changes:
+            with self.lock:
+                pending = [(d, s.take_unsaved()) for d, s in self.sessions.items()]
+            for device, blocks in pending:
+                if blocks:
+                    self.store.append_session_samples(device, blocks)
 
     def _resume(self, stored: StoredSession) -> None:
         """Go on collecting a session the store holds."""
