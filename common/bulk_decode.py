@@ -512,6 +512,13 @@ def _plan(kind: str, pattern: int) -> tuple[tuple[str, int, int, int, bool], ...
     return plan
 
 
+def load() -> None:
+    """Load the bulk reader's compiled code (numba's cache, or compiling it), about half a
+    second on two cores, so that the first payloads a service reads do not wait for it."""
+    for kind in KINDS:
+        decode_columns([], kind)
+
+
 def decode_columns(payloads: Sequence[bytes], kind: str, max_samples: int = 1) -> Columns:
     """Parse ``payloads`` (each one msgpack message) as ``kind`` blocks of at most
     ``max_samples`` samples (give limits.max_block's, as limits.check_message does); see the

@@ -8,7 +8,14 @@ import pytest
 from test_ins import walk_like
 
 from common.ins import kernel as K
-from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT, SLOT_INT, FilterBank
+from common.ins.bank import (
+    EVENT_RESTARTED,
+    EVENT_STATE_DUE,
+    SLOT,
+    SLOT_INT,
+    FilterBank,
+    field_release_steps,
+)
 from common.ins.filter import Navigator, NavParams
 
 RATE_HZ = 400.0
@@ -305,3 +312,24 @@ def test_late_fields_count_in_a_stance_taken_over_midway(magnetic_walk):
     counters = second.navigator(b).counters()
     assert counters["mag_late"] >= 10
     assert counters["mag_used"] == 1
+
+
+def test_held_fields_are_released_just_before_their_samples_a_few_at_a_time():
+    """field_release_steps: every field goes in before the first sample at or after its counter
+    and not before the step that runs it, no step hands over more than ``per_step`` but one of a
+    single sample, and the fields beyond the last sample are left out."""
+    counter = np.concatenate([np.arange(0, 200), np.arange(600, 640)])
+    fields = np.concatenate([np.arange(-8, 200, 4), [400, 404], np.arange(600, 660, 4)])
+    steps = field_release_steps(counter, fields, per_step=8)
+    assert steps[-1][0] == len(counter)
+    start = given = 0
+    for end, fields_end in steps:
+        assert end > start and fields_end >= given
+        handed = fields[given:fields_end]
+        assert len(handed) <= 8 or end - start == 1, (start, end, handed)
+        assert np.all(handed <= counter[end - 1])
+        assert np.all(fields[fields_end:] > counter[end - 1])
+        start, given = end, fields_end
+    assert fields[given:].tolist() == [640, 644, 648, 652, 656]
+    assert field_release_steps(np.zeros(0, dtype=np.int64), fields) == []
+    assert field_release_steps(counter, np.zeros(0, dtype=np.int64)) == [(len(counter), 0)]

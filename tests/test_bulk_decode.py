@@ -4,6 +4,7 @@ on every truncation and random corruption of real payloads."""
 from __future__ import annotations
 
 import math
+import pathlib
 
 import msgpack
 import numpy as np
@@ -344,3 +345,23 @@ def test_every_truncation_and_random_corruption_of_real_payloads(sizes):
             assert want is not None, payload
             rows = columns.rows(index)
             assert_same_block(columns.block(rows.start, rows.stop), want)
+
+
+def test_load_leaves_the_bulk_reader_compiled():
+    """bulk_decode.load, in a fresh interpreter: the reader's numba function has a compiled
+    signature afterwards and none before (what a service calls before its first payload, so
+    that none waits for the compile or the cache)."""
+    import subprocess
+    import sys
+
+    script = (
+        "from common import bulk_decode; before = len(bulk_decode._parse.signatures); "
+        "bulk_decode.load(); print(before, len(bulk_decode._parse.signatures))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+        cwd=pathlib.Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    before, after = (int(v) for v in done.stdout.split())
+    assert before == 0 and after >= 1

@@ -461,3 +461,59 @@ def test_a_device_beyond_the_limit_is_rejected_without_losing_the_others_samples
         assert counters["imu_samples"] == 2 * n
         assert counters["rejected"] == n
         assert sorted(name for name, _ in service.devices.items()) == ["foot1", "foot2"]
+
+
+def test_fields_that_come_while_a_device_is_taken_up_count_as_if_in_time(router_endpoint):
+    """A device this instance owns, present while another instance lives, waits for that
+    instance's final state (TAKEOVER_WAIT_S) before it is navigated here. Its corrected fields
+    that come meanwhile are kept with its imu samples and handed to the filter before the
+    samples of their counters: the filter ends bit for bit as one that had every field in time,
+    and the device goes on the steady path once none is held any more."""
+    from common import placement
+    from common.sim.scenarios import walk_rectangle
+    from common.sim.sensors import ImuModel, MagnetometerModel, simulate
+    from services.navigation.service import TAKEOVER_WAIT_S
+
+    truth = walk_rectangle(6.0, 3.0, laps=1, rate_hz=400.0)
+    data = simulate(truth, ImuModel.mti_g710(), MagnetometerModel(noise_ut=0.3), seed=3)
+    fields = np.arange(0, len(data.t), 4)
+    every_field = DeviceNavigation.alone("foot1", NavParams())
+
+    def field_block(start: int, stop: int) -> messages.MagBlock:
+        counters = fields[(fields >= start) & (fields < stop)]
+        return messages.MagBlock(
+            device="foot1", t_device=data.t[counters], counter=counters,
+            t_host=np.full(len(counters), time.time()), magnetic_field=data.mag[counters],
+            unit="uT", calibration_version=1,
+        )  # fmt: skip
+
+    with ready_navigation(router_endpoint, instance="here") as service:
+        other = next(f"there{i}" for i in range(100)
+                     if placement.owner("foot1", {"here", f"there{i}"}) == "here")  # fmt: skip
+        service.set_instances({"here", other})
+        service.set_present({"foot1"})
+        started = time.monotonic()
+        for start in range(0, len(data.t), 4):
+            stop = min(start + 4, len(data.t))
+            block = imu_block(data.t[start:stop], data.acc[start:stop], data.gyr[start:stop],
+                              start)  # fmt: skip
+            every_field.add_mag(field_block(start, stop))
+            every_field.add_imu(block)
+            service.on_mag_payloads(
+                "magstep/dev/foot1/mag/corrected", [messages.encode(field_block(start, stop))]
+            )
+            service.on_imu_payloads("magstep/dev/foot1/imu", [messages.encode(block)])
+            service.flush_imu()
+            if time.monotonic() - started < 2 * TAKEOVER_WAIT_S:
+                time.sleep(0.01)
+        kept = service.service.counters().get("mag_kept_for_take_up", 0)
+        navigation, _ = service.devices.find("foot1")
+        assert kept > 0, kept
+        assert navigation.paired == every_field.paired == len(fields)
+        got, want = navigation.navigator.snapshot(), every_field.navigator.snapshot()
+        assert got.keys() == want.keys()
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+        assert navigation.navigator.counters()["mag_used"] >= 5
+        assert not navigation.holding
+        assert "magstep/dev/foot1/imu" in service._steady_keys()

@@ -65,6 +65,28 @@ FIELD_MEMORY = 64
 """Corrected fields kept per device while they wait for their imu sample (the newest)."""
 
 
+def field_release_steps(
+    counter: np.ndarray, field_counter: np.ndarray, per_step: int = FIELD_MEMORY // 2
+) -> list[tuple[int, int]]:
+    """How to run imu samples of packet counters ``counter`` (n,) with fields held back for them
+    (``field_counter`` (m,), ascending) so that each field is handed to the bank just before the
+    first sample at or after its counter, at most ``per_step`` at a time (a step of one sample
+    may hand over more): the steps as (samples end, fields end) — step i runs samples
+    ``[end of i-1, samples end)`` after adding fields ``[end of i-1, fields end)``. Fields beyond
+    the last sample are left out (fields end of the last step < m)."""
+    n = len(counter)
+    due = np.maximum.accumulate(np.searchsorted(field_counter, counter, side="right")) if n else []
+    steps: list[tuple[int, int]] = []
+    start = given = 0
+    while start < n:
+        end = int(np.searchsorted(due, given + per_step, side="right"))
+        end = min(max(end, start + 1), n)
+        given = int(due[end - 1])
+        steps.append((end, given))
+        start = end
+    return steps
+
+
 @njit(cache=True, error_model="numpy")
 def add_fields(
     XI: Array, field_counter: Array, field: Array, slots: Array, counter: Array, values: Array

@@ -792,7 +792,8 @@ class CalibrationService:
         }
 
     def run(self) -> int:
-        """Serve until stopped; the exit status."""
+        """Serve until stopped (the bulk reader's compiled code loaded before the session
+        opens); the exit status."""
         service = self.service
         service.add_details(self.details)
         service.add_periodic(self.expire_devices)
@@ -804,6 +805,7 @@ class CalibrationService:
             self.in_use.start()
         service.add_closer(self.store.close)
         service.add_closer(self.save_sessions)
+        bulk_decode.load()
         with service:
             assert service.session is not None
             self._membership = LiveInstances(

@@ -107,8 +107,7 @@ def warm_up(notify: Callable[[str], None] | None = None) -> float:
         np.zeros(1, dtype=np.int64),
     )
     bank.step(slot, *samples)
-    for kind in bulk_decode.KINDS:
-        bulk_decode.decode_columns([], kind)
+    bulk_decode.load()
     return time.monotonic() - started
 
 

@@ -43,8 +43,17 @@ import zenoh
 
 from common import backfill, bulk_decode, bus, keys, messages, placement
 from common.bus import BusSettings, SubscriberGroup
-from common.ins.bank import EVENT_RESTARTED, EVENT_STATE_DUE, SLOT, SLOT_INT, FilterBank
+from common.ins.bank import (
+    EVENT_RESTARTED,
+    EVENT_STATE_DUE,
+    FIELD_MEMORY,
+    SLOT,
+    SLOT_INT,
+    FilterBank,
+    field_release_steps,
+)
 from common.ins.filter import Navigator, NavParams
+from common.ins.kernel import N_OUT
 from common.ins.pose_row import PoseEncoder
 from common.limits import DEFAULT_LIMITS, Limits, check_message
 from services.devices import DeviceTable
@@ -105,6 +114,7 @@ class DeviceNavigation:
         self.navigator = bank.navigator(self.slot)
         self.last_mag_host = -np.inf
         self.pose_encoder = PoseEncoder(device)
+        self._held: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def alone(
@@ -151,6 +161,24 @@ class DeviceNavigation:
             np.ascontiguousarray(block.magnetic_field, dtype=np.float64),
         )
 
+    def hold_fields(self, counter: np.ndarray, values: np.ndarray) -> None:
+        """Corrected fields (counters (m,), fields (m, 3)) that came before this device was
+        taken up: ``run`` hands each to the bank just before the samples of its counter, as if
+        it had come then (bank.field_release_steps), so the bank's FIELD_MEMORY never has to
+        hold them all at once."""
+        if len(counter) == 0:
+            return
+        order = np.argsort(counter, kind="stable")
+        self._held = (
+            np.ascontiguousarray(counter[order], dtype=np.int64),
+            np.ascontiguousarray(values[order], dtype=np.float64),
+        )
+
+    @property
+    def holding(self) -> bool:
+        """Whether fields held at the take-up still wait for their samples (``run`` only)."""
+        return self._held is not None
+
     def add_imu(self, block: messages.ImuBlock, poses: bool = True) -> np.ndarray | None:
         """``run`` of a block's columns; the causal pose row due (1, N_OUT), else None."""
         rows, _ = self.run(block.t_device, block.acc, block.gyr, block.counter, poses)
@@ -166,17 +194,44 @@ class DeviceNavigation:
     ) -> tuple[np.ndarray, int]:
         """Run the samples of one message (device time t (n,) s, acc (n, 3) m/s², gyr (n, 3)
         rad/s, packet counters (n,)) through the filter; the causal pose row due after them
-        (at most one; none unless ``poses``) and the number of restarts."""
+        (at most one; none unless ``poses``) and the number of restarts. Fields held at the
+        take-up (``hold_fields``) go in before their samples; once those left fit the bank's
+        memory (half of it) they go in at once and nothing is held any more."""
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        acc = np.ascontiguousarray(acc, dtype=np.float64)
+        gyr = np.ascontiguousarray(gyr, dtype=np.float64)
+        counter = np.ascontiguousarray(counter, dtype=np.int64)
+        if self._held is None:
+            return self._step(t, acc, gyr, counter, poses)
+        held_counter, held_values = self._held
+        rows, restarts = np.zeros((0, N_OUT)), 0
+        start = given = 0
+        for end, fields_end in field_release_steps(counter, held_counter):
+            self._add_fields(held_counter[given:fields_end], held_values[given:fields_end])
+            part = slice(start, end)
+            rows, step_restarts = self._step(
+                t[part], acc[part], gyr[part], counter[part], poses and end == len(t)
+            )
+            restarts += step_restarts
+            start, given = end, fields_end
+        if len(held_counter) - given <= FIELD_MEMORY // 2:
+            self._add_fields(held_counter[given:], held_values[given:])
+            self._held = None
+        else:
+            self._held = (held_counter[given:], held_values[given:])
+        return rows, restarts
+
+    def _step(
+        self, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray, poses: bool
+    ) -> tuple[np.ndarray, int]:
         rows, _, restarts = self.bank.step(
-            np.full(len(t), self.slot, dtype=np.int64),
-            np.ascontiguousarray(t, dtype=np.float64),
-            np.ascontiguousarray(acc, dtype=np.float64),
-            np.ascontiguousarray(gyr, dtype=np.float64),
-            np.ascontiguousarray(counter, dtype=np.int64),
-            poses,
-            block=True,
+            np.full(len(t), self.slot, dtype=np.int64), t, acc, gyr, counter, poses, block=True
         )
         return rows, restarts
+
+    def _add_fields(self, counter: np.ndarray, values: np.ndarray) -> None:
+        if len(counter):
+            self.bank.add_fields(np.full(len(counter), self.slot, dtype=np.int64), counter, values)
 
     def state_message(self, instance: str, given_to: str | None = None) -> messages.NavState | None:
         """The filter state at its last completed sample (the final one, when ``given_to`` names
@@ -279,6 +334,13 @@ def _imu_blocks(
     return blocks, refused
 
 
+def _forget_before(kept: deque, cutoff: float) -> None:
+    """Drop the entries of ``kept`` (arrival time first, oldest first) that came before
+    ``cutoff``."""
+    while kept and kept[0][0] < cutoff:
+        kept.popleft()
+
+
 def _in_time_order(blocks: list[messages.ImuBlock]) -> list[messages.ImuBlock]:
     return sorted(blocks, key=lambda block: float(block.t_device[0]))
 
@@ -295,12 +357,14 @@ def _between(
 
 
 class Standby:
-    """A device this instance is taking up: its imu blocks that came live since (the last
-    HANDOVER_BUFFER_S of them, host clock), when it was given this instance and by whom, and the
-    payloads fetched from the source's backfill (None until the fetch is done)."""
+    """A device this instance is taking up: its imu blocks and corrected fields that came live
+    since (the last HANDOVER_BUFFER_S of them, host clock), when it was given this instance and
+    by whom, and the payloads fetched from the source's backfill (None until the fetch is
+    done)."""
 
     def __init__(self) -> None:
         self.blocks: deque[tuple[float, messages.ImuBlock]] = deque()
+        self.fields: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self.gained_at: float | None = None
         self.previous_owner: str | None = None
         self.asked_at: float | None = None
@@ -310,11 +374,23 @@ class Standby:
     def keep(self, blocks: list[messages.ImuBlock], now: float) -> None:
         """Keep ``blocks``, which came at ``now`` (host clock, s), and forget the kept ones
         older than HANDOVER_BUFFER_S."""
-        kept = self.blocks
-        kept.extend((now, block) for block in blocks)
-        cutoff = now - HANDOVER_BUFFER_S
-        while kept and kept[0][0] < cutoff:
-            kept.popleft()
+        self.blocks.extend((now, block) for block in blocks)
+        _forget_before(self.blocks, now - HANDOVER_BUFFER_S)
+
+    def keep_fields(self, counter: np.ndarray, values: np.ndarray, now: float) -> None:
+        """Keep corrected fields (counters (m,), fields (m, 3)) that came at ``now``, as
+        ``keep`` keeps blocks."""
+        self.fields.append((now, counter, values))
+        _forget_before(self.fields, now - HANDOVER_BUFFER_S)
+
+    def kept_fields(self) -> tuple[np.ndarray, np.ndarray]:
+        """The fields kept: counters (m,) int64 and fields (m, 3), in arrival order."""
+        if not self.fields:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        return (
+            np.concatenate([counter for _, counter, _ in self.fields]).astype(np.int64),
+            np.concatenate([values for _, _, values in self.fields]),
+        )
 
     def live_blocks(self) -> list[messages.ImuBlock]:
         """The blocks kept, in device-time order of their first samples."""
@@ -323,6 +399,7 @@ class Standby:
     def gained(self, now: float, previous_owner: str | None) -> None:
         """Given this instance at ``now`` by ``previous_owner`` (None: by no live instance)."""
         self.blocks.clear()
+        self.fields.clear()
         self.gained_at = now
         self.previous_owner = previous_owner
         self.asked_at = None
@@ -503,6 +580,8 @@ class NavigationService:
         state = self.states.get(dev)
         if state is not None:
             navigation.restore(state)
+        if standby is not None:
+            navigation.hold_fields(*standby.kept_fields())
         fetched, refused = _imu_blocks(
             (standby.backfill or []) if standby else [], self.service.limits
         )
@@ -844,7 +923,7 @@ class NavigationService:
         steady = {
             keys.imu(ns, name): (name, navigation.slot)
             for name, (navigation, _) in self.devices.items()
-            if self.owner(name) == self.instance
+            if self.owner(name) == self.instance and not navigation.holding
         }
         self._steady = (version, steady)
         return steady
@@ -899,10 +978,13 @@ class NavigationService:
             mine, index = results[index : index + len(payloads)], index + len(payloads)
             dev = self._key_device(key, len(payloads))
             entry = self.devices.find(dev) if dev is not None else None
+            standby = self.standby.find(dev) if entry is None and dev is not None else None
             for result in mine:
                 if isinstance(result, messages.PayloadError):
                     self.service.reject(key, result)
                 elif entry is None:
+                    if standby is not None:
+                        self._keep_for_take_up(standby, columns, result, now)
                     continue
                 elif type(result) is range:
                     entry[0].last_mag_host = now
@@ -919,6 +1001,24 @@ class NavigationService:
                 columns.contiguous("magnetic_field")[index],
             )
             self.service.count("mag_samples", len(rows))
+
+    def _keep_for_take_up(
+        self,
+        standby: Standby,
+        columns: bulk_decode.Columns,
+        result: range | messages.MagBlock,
+        now: float,
+    ) -> None:
+        """Keep the fields of one payload (rows of the bulk read, or a decoded block) of a
+        device being taken up, for its filter once it is (``_take``)."""
+        if type(result) is range:
+            index = np.arange(result.start, result.stop, dtype=np.int64)
+            counter = columns.column("counter")[index]
+            values = columns.contiguous("magnetic_field")[index]
+        else:
+            counter, values = result.counter, result.magnetic_field
+        standby.keep_fields(np.asarray(counter), np.asarray(values, dtype=np.float64), now)
+        self.service.count("mag_kept_for_take_up", len(counter))
 
     def flush_imu(self) -> None:
         """Navigate the payloads that came since the last flush (what the imu subscription took
@@ -940,7 +1040,8 @@ class NavigationService:
         rows: list[int] = []
         slots: list[int] = []
         for dev, items in pending.items():
-            if columns is not None and all(type(item) is int for item in items):
+            holding = self._entry(dev)[0].holding
+            if columns is not None and not holding and all(type(item) is int for item in items):
                 rows.extend(items)
                 slots.extend([self._entry(dev)[0].slot] * len(items))
                 continue
@@ -1009,7 +1110,10 @@ class NavigationService:
         self, dev: str, t: np.ndarray, acc: np.ndarray, gyr: np.ndarray, counter: np.ndarray
     ) -> None:
         device, _ = self._entry(dev)
+        holding = device.holding
         rows, restarts = device.run(t, acc, gyr, counter)
+        if holding and not device.holding:
+            self._devices_changed()
         self.service.count("imu_samples", len(t))
         self._published(rows, np.full(len(rows), device.slot, dtype=np.int64), restarts)
 

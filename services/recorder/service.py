@@ -158,8 +158,7 @@ class Recorder:
         self.service.add_closer(self.publish_counters)
         self.service.add_closer(self.writer.close)
         self.service.add_details(self.details)
-        for kind in set(BULK_KINDS.values()):
-            bulk_decode.decode_columns([], kind)
+        bulk_decode.load()
         self._subscriber = bus.ChannelSubscriber(
             self.service.session,
             self.key_expr,
