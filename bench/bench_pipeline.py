@@ -3,17 +3,17 @@ navigation instances, calibration (an active fit per device, so navigation is ma
 recorder, each a process on a loopback router.
 
 Per (N, K) it prints the pose latency (p50/p99, from the publisher's put of a sample to the
-arrival of its pose at a subscriber), the samples lost anywhere (navigation, calibration,
-recorder), how far the publisher fell behind its real-time schedule (back-pressure; a late
-publisher puts the samples due by then as one message, as acquisition does with what one serial
-read returns, and the imu samples per message say how often), and the CPU of every process over
-the measured window. Baselines in the same run: a process that only
-receives the same imu stream (the floor of taking it off the bus in Python; measured alone
-before the services start, so that it takes no CPU from them) and the filter kernel alone on
-the same samples; and the wall time of a put beside a busy Python thread under
-CPython's 5 ms switch interval and the services' 1 ms (the wait for the GIL after a put). Then
-the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K, and
-the top entries of a profile of one navigation instance. The machine is shared: the figures
+arrival of its pose at a subscriber), the samples lost anywhere (navigation, calibration, the
+corrected fields between calibration and navigation, recorder), how far the publisher fell
+behind its real-time schedule (back-pressure; a late publisher puts the samples due by then as
+one message, as acquisition does with what one serial read returns, and the imu samples per
+message say how often), and the CPU of every process over the measured window. Baselines in the
+same run: a process that only receives the same imu stream (the floor of taking it off the bus
+in Python; measured alone before the services start, so that it takes no CPU from them) and the
+filter kernel alone on the same samples; and the wall time of a put beside a busy Python thread
+under CPython's 5 ms switch interval and the services' 1 ms (the wait for the GIL after a put).
+Then the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K,
+and the top entries of a profile of one navigation instance. The machine is shared: the figures
 move with its load; compare the ratios.
 
     .venv/bin/python bench/bench_pipeline.py                      # N = 1, 10, 25, 50; K = 1, 2
@@ -592,6 +592,11 @@ def run_config(
         )
 
     navigated = sum(s.counters.get("imu_samples", 0) for s in navs)
+    fields_taken = sum(
+        s.counters.get(name, 0)
+        for s in navs
+        for name in ("mag_samples", "mag_kept_for_take_up", "mag_not_navigated", "mag_not_owned")
+    )
     cal = final.get("calibration")
     rec = final.get("recorder")
     lost = {
@@ -601,6 +606,11 @@ def run_config(
             cal.counters.get("corrected_samples", 0) + cal.counters.get("raw_without_fit", 0)
             if cal
             else 0
+        ),
+        **(
+            {"mag/corrected": cal.counters.get("corrected_samples", 0) - fields_taken}
+            if cal
+            else {}
         ),
         **({"recorder": rec.counters.get("recorder_lost", 0)} if rec else {}),
         "rejected": sum(s.counters.get("rejected", 0) for s in final.values()),
@@ -613,6 +623,7 @@ def run_config(
         lost=lost,
         mag_paired=devices_total("mag_paired"),
         mag_late=devices_total("mag_late"),
+        mag_dropped=devices_total("mag_dropped"),
         heading_updates=devices_total("mag_used"),
         steps=devices_total("steps"),
         heading_refused=devices_total("mag_rejected_heading"),
@@ -659,9 +670,10 @@ def print_result(r: dict) -> None:
           f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
-          f"({r['mag_late']} after their imu sample); heading updates from the magnetometer "
-          f"{r['heading_updates']} in {r['steps']} steps ({r['heading_refused']} refused by the "
-          f"heading gate); imu samples per "
+          f"({r['mag_late']} after their imu sample; {r['mag_dropped']} dropped: late for a "
+          f"stance that had ended, or too old for any sample); heading updates from the "
+          f"magnetometer {r['heading_updates']} in {r['steps']} steps ({r['heading_refused']} "
+          f"refused by the heading gate); imu samples per "
           f"message {r['samples_per_imu_message']:.2f}; every device posed "
           f"{r['take_up_s']:.1f} s after the first put")  # fmt: skip
     if r["walk_ended_in_window"]:

@@ -333,3 +333,41 @@ def test_held_fields_are_released_just_before_their_samples_a_few_at_a_time():
     assert fields[given:].tolist() == [640, 644, 648, 652, 656]
     assert field_release_steps(np.zeros(0, dtype=np.int64), fields) == []
     assert field_release_steps(counter, np.zeros(0, dtype=np.int64)) == [(len(counter), 0)]
+
+
+@pytest.mark.parametrize("late_samples", [0, 3, 60, 200])
+def test_every_field_given_is_used_dropped_or_still_waiting(magnetic_walk, late_samples):
+    """The bank accounts for each field it was given: paired (in time or late), counted as
+    ``mag_dropped``, or still waiting for its sample; with every field in time none is
+    dropped, and fields late for stances that ended are."""
+    bank = run_fields_late(magnetic_walk, late_samples)
+    last = len(magnetic_walk[0]) - 1
+    given = sum(1 for c in range(0, last + 1 - 64, 4) if c + late_samples <= last)
+    counters = bank.navigator(0).counters()
+    paired = int(bank.XI[0, SLOT_INT.paired])
+    waiting = len(bank.waiting_fields(0))
+    assert paired + counters["mag_dropped"] + waiting == given, (paired, counters, waiting)
+    if late_samples <= 3:
+        assert counters["mag_dropped"] == 0
+    else:
+        assert counters["mag_dropped"] > 100
+
+
+def test_fields_pushed_out_or_repeated_count_as_dropped(walks):
+    """More fields than FIELD_MEMORY ahead of the samples: the oldest are pushed out; a
+    counter's field given twice pairs once: both counted as dropped, nothing unaccounted."""
+    from common.ins.bank import FIELD_MEMORY
+
+    t, acc, gyr, _ = walks[0]
+    bank = bank_of(1)
+    slot = bank.take_slot()
+    ahead = np.arange(0, 4 * (FIELD_MEMORY + 10), 4)
+    bank.add_fields(np.full(len(ahead), slot), ahead, np.ones((len(ahead), 3)))
+    assert bank.navigator(slot).counters()["mag_dropped"] == 10
+    bank.add_fields(np.full(2, slot), np.array([ahead[-1]] * 2), np.ones((2, 3)))
+    n = int(ahead[-1]) + 1
+    bank.step(np.full(n, slot), t[:n], acc[:n], gyr[:n], np.arange(n))
+    counters = bank.navigator(slot).counters()
+    paired = int(bank.XI[slot, SLOT_INT.paired])
+    assert paired + counters["mag_dropped"] + len(bank.waiting_fields(slot)) == len(ahead) + 2
+    assert counters["mag_dropped"] >= 12

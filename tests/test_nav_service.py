@@ -506,9 +506,12 @@ def test_fields_that_come_while_a_device_is_taken_up_count_as_if_in_time(router_
             service.flush_imu()
             if time.monotonic() - started < 2 * TAKEOVER_WAIT_S:
                 time.sleep(0.01)
-        kept = service.service.counters().get("mag_kept_for_take_up", 0)
+        counters = service.service.counters()
+        kept = counters.get("mag_kept_for_take_up", 0)
         navigation, _ = service.devices.find("foot1")
         assert kept > 0, kept
+        assert kept + counters["mag_samples"] == len(fields), counters
+        assert counters.get("mag_not_navigated", 0) == 0
         assert navigation.paired == every_field.paired == len(fields)
         got, want = navigation.navigator.snapshot(), every_field.navigator.snapshot()
         assert got.keys() == want.keys()

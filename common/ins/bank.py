@@ -89,10 +89,11 @@ def field_release_steps(
 
 @njit(cache=True, error_model="numpy")
 def add_fields(
-    XI: Array, field_counter: Array, field: Array, slots: Array, counter: Array, values: Array
-) -> None:
+    XI: Array, SI: Array, field_counter: Array, field: Array, slots: Array, counter: Array,
+    values: Array,
+) -> None:  # fmt: skip
     """Keep field ``values[k]`` (3,) of packet counter ``counter[k]`` for slot ``slots[k]``,
-    dropping the slot's oldest when FIELD_MEMORY wait."""
+    dropping the slot's oldest (counted as ``mag_dropped``) when FIELD_MEMORY wait."""
     memory = field_counter.shape[1]
     for k in range(slots.shape[0]):
         s = slots[k]
@@ -101,6 +102,7 @@ def add_fields(
         if count == memory:
             head = (head + 1) % memory
             count -= 1
+            SI[s, K.ISTATE.mag_dropped] += 1
         j = (head + count) % memory
         field_counter[s, j] = counter[k]
         for i in range(3):
@@ -112,7 +114,9 @@ def add_fields(
 @njit(cache=True, error_model="numpy")
 def _pair(XI, field_counter, field, s, c, pair_counts, mag1, sf, si, ring):
     """The field for a sample of counter ``c`` of slot ``s`` into mag1[0] (NaN when none); a
-    waiting field whose own sample was pushed already goes where K.place_late_field puts it."""
+    waiting field whose own sample was pushed already goes where K.place_late_field puts it.
+    A field used nowhere (too old for this sample, or one found earlier for it) counts as
+    ``mag_dropped``."""
     memory = field_counter.shape[1]
     head = XI[s, SLOT_INT.field_head]
     count = XI[s, SLOT_INT.field_count]
@@ -123,7 +127,11 @@ def _pair(XI, field_counter, field, s, c, pair_counts, mag1, sf, si, ring):
         if late == 1:
             XI[s, SLOT_INT.paired] += 1
         elif late == -1 and c - fc <= pair_counts:
+            if found >= 0:
+                si[K.ISTATE.mag_dropped] += 1
             found = head
+        else:
+            si[K.ISTATE.mag_dropped] += 1
         head = (head + 1) % memory
         count -= 1
     XI[s, SLOT_INT.field_head] = head
@@ -270,7 +278,7 @@ class FilterBank:
     def add_fields(self, slots: np.ndarray, counter: np.ndarray, values: np.ndarray) -> None:
         """Corrected fields (n, 3) of packet counters (n,) for slots (n,) (int64 arrays)."""
         with self.lock:
-            add_fields(self.XI, self.field_counter, self.field, slots, counter, values)
+            add_fields(self.XI, self.SI, self.field_counter, self.field, slots, counter, values)
 
     def step(
         self,

@@ -154,6 +154,7 @@ ISTATE = layout(
         ("mag_rejected_heading", 1),
         ("mag_invalid", 1),
         ("mag_late", 1),  # fields used though they came after their imu sample
+        ("mag_dropped", 1),  # fields not used: too old for any sample, late for an ended stance
         ("mounting", 1),  # 1 z up, -1 z down, 0 unknown
         ("heading_from_mag", 1),
         ("non_finite", 1),
@@ -203,7 +204,7 @@ COUNTERS = (
     "received", "duplicates", "repeated_time", "gaps", "lost_samples", "backwards_time",
     "long_gaps", "non_finite", "processed", "steps", "zupt_updates", "mag_used",
     "mag_rejected_magnitude", "mag_rejected_inclination", "mag_rejected_heading", "mag_invalid",
-    "mag_late",
+    "mag_late", "mag_dropped",
 )  # fmt: skip
 COUNTER_NAMES = {name: getattr(ISTATE, name) for name in COUNTERS}
 

@@ -985,6 +985,8 @@ class NavigationService:
                 elif entry is None:
                     if standby is not None:
                         self._keep_for_take_up(standby, columns, result, now)
+                    else:
+                        self.service.count("mag_not_navigated", len(result))
                     continue
                 elif type(result) is range:
                     entry[0].last_mag_host = now
@@ -1126,6 +1128,8 @@ class NavigationService:
             dev = self._key_device(key, len(payloads))
             if dev is not None and self.owner(dev) == self.instance:
                 self._arrived_mag.append((key, payloads))
+            elif dev is not None:
+                self.service.count("mag_not_owned", len(payloads))
             return
         for payload in payloads:
             try:
@@ -1139,6 +1143,7 @@ class NavigationService:
         """Hand the corrected samples to their device's filter."""
         entry = self.devices.find(self._device_name(key))
         if entry is None:
+            self.service.count("mag_not_navigated", len(block))
             return
         entry[0].add_mag(block)
         self.service.count("mag_samples", len(block))
