@@ -141,6 +141,30 @@ FIELDS: dict[str, tuple[Field, ...]] = {
             doc="in the final state of an instance that gave the device away, the instance it "
             "gave it to",
         ),
+        Field(
+            "stance_field",
+            "float",
+            "see unit",
+            3,
+            per_sample=False,
+            required=False,
+            doc="sum of the body-frame corrected fields of the stance going on, its samples run "
+            "so far (the heading update's mean at the stance's end)",
+        ),
+        Field(
+            "stance_field_count",
+            "int",
+            per_sample=False,
+            required=False,
+            doc="fields in stance_field",
+        ),
+        Field(
+            "stance_counter0",
+            "int",
+            per_sample=False,
+            required=False,
+            doc="packet counter of the first sample of the stance going on",
+        ),
     ),
     "calibration": (
         Field("device", "str", per_sample=False),
@@ -291,6 +315,9 @@ class NavState(Message):
     instance: str
     last_pose_t: float | None = None
     given_to: str | None = None
+    stance_field: np.ndarray | None = None
+    stance_field_count: int | None = None
+    stance_counter0: int | None = None
 
 
 @dataclass

@@ -139,3 +139,54 @@ def test_owners_agree_and_only_a_leaving_instances_devices_move():
     moved = [d for d in devices if two[d] != three[d]]
     assert moved and all(three[d] == "nav-b" for d in moved)
     assert placement.owner("foot01", []) is None
+
+
+def fed_with_fields(device: DeviceNavigation, data, start: int, stop: int) -> None:
+    """Samples [start, stop) of a walk in blocks of 4, each block's corrected fields (every 4th
+    counter) given just before it."""
+    for i in range(start, stop, 4):
+        j = min(i + 4, stop)
+        counters = np.array([c for c in range(i, j) if c % 4 == 0], dtype=np.int64)
+        if len(counters):
+            device.add_mag(messages.MagBlock("d", data.t[counters], counters, data.t[counters],
+                                             data.mag[counters], "uT"))  # fmt: skip
+        device.add_imu(block_of(data, i, j), poses=False)
+
+
+def test_a_hand_over_late_in_a_stance_carries_the_stance_field_so_far(walk):
+    """The state sent at a hand-over late in a stance holds the body-frame fields that stance
+    summed so far (with their count and the stance's first counter); the instance that takes
+    the device on ends that stance with the heading update the uninterrupted filter makes, not
+    with the few fields it saw itself (fewer than mag_min_samples)."""
+
+    def alone() -> DeviceNavigation:
+        return DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+
+    n = len(walk.t)
+    probe, late_in_stance = alone(), None
+    for i in range(0, n, 4):
+        fed_with_fields(probe, walk, i, min(i + 4, n))
+        snap = probe.navigator.snapshot()
+        if snap and snap["stance"] and (snap["stance_field_count"] or 0) >= 10:
+            late_in_stance = min(i + 4, n)
+        elif late_in_stance is not None and snap and not snap["stance"]:
+            break
+    assert late_in_stance is not None, "no stance with ten fields in the walk"
+    giver = alone()
+    fed_with_fields(giver, walk, 0, late_in_stance)
+    state = messages.decode(messages.encode(giver.state_message("a")), "nav_state")
+    assert state.stance and state.stance_field_count >= 10
+    assert state.stance_counter0 is not None and state.stance_counter0 < late_in_stance
+    used_at_hand_over = giver.navigator.counters()["mag_used"]
+    taker = alone()
+    taker.restore(state)
+    first = int(np.searchsorted(walk.t, state.t_device, side="right"))
+    assert 0 < late_in_stance - first < 4 * NavParams().mag_min_samples
+    fed_with_fields(taker, walk, first, n)
+    fed_with_fields(giver, walk, late_in_stance, n)
+    taken_used = taker.navigator.counters()["mag_used"]
+    assert taken_used == giver.navigator.counters()["mag_used"] - used_at_hand_over > 0
+    yaw = [K.yaw_of_quat(d.navigator.snapshot()["quaternion"]) for d in (giver, taker)]
+    assert abs(np.degrees(np.angle(np.exp(1j * (yaw[1] - yaw[0]))))) < 0.5
+    end = [d.navigator.snapshot()["position"] for d in (giver, taker)]
+    assert np.linalg.norm(end[1] - end[0]) < 0.05

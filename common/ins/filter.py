@@ -248,6 +248,19 @@ _INTEGER_STATE = (("half_window", K.ISTATE.half_window), ("mounting", K.ISTATE.m
 """Where each named part of a snapshot lives in the kernel's state arrays."""
 
 
+def _stance_field_of(sf: np.ndarray, si: np.ndarray) -> dict:
+    """The stance going on's field sum, its count and its first counter, for a snapshot (None
+    where there is none: in a swing, or no field yet)."""
+    stance = bool(si[K.ISTATE.prev_stance])
+    count = int(sf[K.FSTATE.stance_mag_n]) if stance else 0
+    counter0 = sf[K.FSTATE.stance_counter0]
+    return {
+        "stance_field": sf[K.FSTATE.stance_mag : K.FSTATE.stance_mag + 3].copy() if count else None,
+        "stance_field_count": count or None,
+        "stance_counter0": int(counter0) if stance and math.isfinite(counter0) else None,
+    }
+
+
 class Navigator:
     """Streaming navigation filter for one device.
 
@@ -380,6 +393,7 @@ class Navigator:
         values["stance"] = bool(si[K.ISTATE.prev_stance])
         values["heading_from_mag"] = bool(si[K.ISTATE.heading_from_mag])
         values["covariance"] = self._P.copy()
+        values.update(_stance_field_of(sf, si))
         return values
 
     def restore(self, state: dict) -> None:
@@ -398,6 +412,14 @@ class Navigator:
         si[K.ISTATE.heading_from_mag] = int(bool(state["heading_from_mag"]))
         si[K.ISTATE.n_first_dt] = K.N_FIRST_DT
         si[K.ISTATE.phase] = 2
+        count = state.get("stance_field_count")
+        if state["stance"] and count and state.get("stance_field") is not None:
+            sf[K.FSTATE.stance_mag : K.FSTATE.stance_mag + 3] = np.asarray(
+                state["stance_field"], dtype=np.float64
+            )
+            sf[K.FSTATE.stance_mag_n] = float(count)
+        if state["stance"] and state.get("stance_counter0") is not None:
+            sf[K.FSTATE.stance_counter0] = float(state["stance_counter0"])
         sf[K.FSTATE.detector_prev_t] = sf[K.FSTATE.prev_t]
         K.set_stance_hold(self._prm, si, sf[K.FSTATE.nominal_dt])
         self._P[:, :] = np.asarray(state["covariance"], dtype=np.float64)
