@@ -457,33 +457,6 @@ class ChannelSubscriber(_Subscription):
         self._thread.join(timeout_s)
 
 
-class PolledSubscriber(_Subscription):
-    """A subscriber without a thread: its samples wait in its channel (give a RingChannel)
-    until the owner's thread takes them (``drain``), so their work runs on the thread that
-    uses them, without another thread contending for the GIL. With a RingChannel it never
-    holds a publisher back: when the ring is full, the oldest go. For a stream that matters
-    only beside another one (the corrected field beside the imu samples it aids), drained at
-    each batch of that one."""
-
-    def drain(self) -> int:
-        """Handle every sample waiting now; how many there were."""
-        try_recv = self._channel.try_recv
-        taken = 0
-        while True:
-            try:
-                sample = try_recv()
-            except Exception:  # the channel is closed when the subscriber is undeclared
-                return taken
-            if sample is None:
-                return taken
-            _handle(self._handler, self._on_error, sample)
-            taken += 1
-
-    def close(self, timeout_s: float = 0.0) -> None:
-        """Undeclare the subscriber (what waits in its channel is dropped)."""
-        self._undeclare()
-
-
 IDLE_POLL_S = 0.0005
 """How long a SubscriberGroup's thread sleeps after a round that found nothing: the most a
 sample waits beyond its arrival while its streams flow."""

@@ -152,9 +152,7 @@ class Service:
         self._declared_keys_most = DECLARED_KEYS_PER_DEVICE * limits.max_devices
         self._details: list[Callable[[], dict[str, Any]]] = []
         self._closers: list[Callable[[], None]] = []
-        self._subscribers: list[
-            bus.ChannelSubscriber | bus.PolledSubscriber | bus.SubscriberGroup
-        ] = []
+        self._subscribers: list[bus.ChannelSubscriber | bus.SubscriberGroup] = []
         self._signalled = False
         self._declared: list[Any] = []
         self.stopping = threading.Event()
@@ -546,9 +544,7 @@ class Service:
         else:
             self.log.error("handler_failed key=%s error=%r", key, exc, exc_info=exc)
 
-    def unsubscribe(
-        self, subscriber: bus.ChannelSubscriber | bus.PolledSubscriber | bus.SubscriberGroup
-    ) -> None:
+    def unsubscribe(self, subscriber: bus.ChannelSubscriber | bus.SubscriberGroup) -> None:
         """Close a subscription made by ``subscribe`` (what its thread holds is handled first)."""
         if subscriber in self._subscribers:
             self._subscribers.remove(subscriber)
@@ -671,10 +667,7 @@ class Publisher:
         self._unmatched_run += 1
 
     def answer_backfill(self, query: zenoh.Query) -> None:
-        """Reply with every stored payload whose counters meet the query's ``from``..``to``."""
+        """Reply with every stored payload whose counters meet the query's ``from``..``to`` (an
+        error reply for a bad range: bus.reply_backfill)."""
         assert self.ring is not None
-        first, last = backfill.parse_range(bus.query_params(query))
-        payloads = self.ring.between(first, last)
-        for payload in payloads:
-            query.reply(query.key_expr, payload)
-        self.service.count("backfill_replies", len(payloads))
+        self.service.count("backfill_replies", bus.reply_backfill(query, self.ring.between))

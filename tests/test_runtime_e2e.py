@@ -220,35 +220,6 @@ def test_a_subscription_takes_what_queued_in_batches_and_flushes_after_each():
     assert batches[0] == 50 and max(batches) == 50 and len(batches) < 200
 
 
-def test_a_polled_subscription_keeps_the_newest_and_never_holds_the_publisher():
-    """Samples of a polled subscription wait in a ring until drained: a publisher with BLOCK
-    congestion control is not held when nobody drains, and a drain hands over the newest
-    ``capacity`` samples, in order, each once."""
-    conf = bus.make_config(listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[])
-    handled: list[int] = []
-    with zenoh.open(conf) as session:
-        polled = bus.PolledSubscriber(
-            session,
-            "t/polled",
-            lambda sample: handled.append(int(sample.payload.to_bytes())),
-            zenoh.handlers.RingChannel(16),
-        )
-        publisher = session.declare_publisher(
-            "t/polled", congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        started = time.monotonic()
-        for i in range(2000):
-            publisher.put(str(i).encode())
-        assert time.monotonic() - started < 5.0
-        assert polled.drain() == 16
-        assert handled == list(range(1984, 2000))
-        assert polled.drain() == 0
-        publisher.put(b"2000")
-        assert wait_until(lambda: polled.drain() == 1, 5)
-        assert handled[-1] == 2000
-        polled.close()
-
-
 def test_a_burst_of_signals_stops_a_service_once(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")
