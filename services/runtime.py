@@ -155,6 +155,7 @@ class Service:
         self._subscribers: list[bus.ChannelSubscriber | bus.SubscriberGroup] = []
         self._signalled = False
         self._declared: list[Any] = []
+        self._status_declared = False
         self.stopping = threading.Event()
         self.session: zenoh.Session | None = None
         self.log = logging.getLogger(f"magstep.{self.name}")
@@ -238,10 +239,12 @@ class Service:
         gc.freeze()
         self.log.info("heap_settled frozen_objects=%d", gc.get_freeze_count())
 
-    def start(self, announce: bool = True) -> Service:
+    def start(self, announce: bool = True, status: bool = True) -> Service:
         """Open the session, declare status (and liveliness, unless ``announce`` is False: then
         ``announce()`` declares it once the service has subscribed to what it must see before
-        others see it), install logging and signals."""
+        others see it; with ``status`` False too, ``announce()`` declares status first, for a
+        service that must answer its own queries as soon as status lists it), install logging
+        and signals."""
         root = logging.getLogger()
         self._formatters = {handler: handler.formatter for handler in root.handlers}
         for handler in root.handlers:
@@ -252,11 +255,8 @@ class Service:
             signal.signal(signal.SIGINT, self._on_signal)
             signal.signal(signal.SIGTERM, self._on_signal)
         self.session = bus.open_session(self._config)
-        self._declared.append(
-            self.session.declare_queryable(
-                keys.status(self.namespace, self.name, self.instance), self._answer_status
-            )
-        )
+        if status:
+            self._declare_status()
         if announce:
             self.announce()
         self._ticker = threading.Thread(target=self._tick, name="periodic", daemon=True)
@@ -265,8 +265,19 @@ class Service:
         self.log.info("started host=%s pid=%d namespace=%s", self.host, os.getpid(), self.namespace)
         return self
 
+    def _declare_status(self) -> None:
+        self._status_declared = True
+        self._declared.append(
+            self._require_session().declare_queryable(
+                keys.status(self.namespace, self.name, self.instance), self._answer_status
+            )
+        )
+
     def announce(self) -> None:
-        """Declare this instance's liveliness token ``{ns}/alive/{service}/{instance}``."""
+        """Declare this instance's liveliness token ``{ns}/alive/{service}/{instance}`` (and its
+        status first, when ``start`` left it out)."""
+        if not self._status_declared:
+            self._declare_status()
         self._declared.append(
             self._require_session()
             .liveliness()

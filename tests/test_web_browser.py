@@ -131,6 +131,8 @@ def screenshot(driver, name: str) -> pathlib.Path:
 def test_an_operators_start_and_stop_run_a_session_that_the_store_then_holds(system, browser):
     load(browser, system["url"], TOKEN)
     assert wait_until(lambda: device_row(browser), 120), "the device never appeared"
+    calibration_up = '#services tr[data-service="calibration"] td.state'
+    assert wait_until(lambda: cell(browser, calibration_up) == "up", 60), "no calibration service"
     session_cell = f'#devices tr[data-device="{DEV}"] td.session'
     click(browser, f'button.start[data-device="{DEV}"]')
     assert wait_until(lambda: "collecting" in message(browser)[0], 60), message(browser)

@@ -793,7 +793,8 @@ class CalibrationService:
 
     def run(self) -> int:
         """Serve until stopped (the bulk reader's compiled code loaded before the session
-        opens); the exit status."""
+        opens); status and liveliness are declared once the queries are served, so a client that
+        finds this instance in status can start a session at once. The exit status."""
         service = self.service
         service.add_details(self.details)
         service.add_periodic(self.expire_devices)
@@ -806,7 +807,8 @@ class CalibrationService:
         service.add_closer(self.store.close)
         service.add_closer(self.save_sessions)
         bulk_decode.load()
-        with service:
+        service.start(announce=False, status=False)
+        try:
             assert service.session is not None
             self._membership = LiveInstances(
                 service.session, self.ns, SERVICE_NAME, self.instance, self.set_instances
@@ -825,6 +827,9 @@ class CalibrationService:
                 service.subscribe(keys.all_devices(self.ns, "imu"), self.on_imu_payload, kind=None)
             service.queryable(f"{self.ns}/dev/*/calibration", self.on_calibration_query)
             service.queryable(f"{self.ns}/dev/*/calibration/session", self.on_session_query)
+            service.announce()
             service.log.info("serving store=%s", self.store.path)
             service.wait()
+        finally:
+            service.close()
         return 0

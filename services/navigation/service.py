@@ -1171,8 +1171,10 @@ class NavigationService:
         }
 
     def run(self) -> int:
-        """Subscribe, watch the other instances, compile the kernel meanwhile, and serve until
-        SIGINT or SIGTERM."""
+        """Subscribe, watch the other instances, and serve until SIGINT or SIGTERM. Alone, the
+        instance takes the devices at once and compiles the kernel meanwhile (their samples are
+        kept); when others navigate, it loads the kernel first and only then follows devices and
+        declares itself, so no device moves to it before it can navigate it."""
         ns = self.service.namespace
         self.service.start(announce=False)
         try:
@@ -1186,6 +1188,8 @@ class NavigationService:
                 self.service.session, ns, SERVICE, self.instance, self.set_instances
             )
             watcher.start()
+            if self.instances - {self.instance}:
+                self._become_ready()
             self._group = self.service.subscriber_group(
                 flush=self.flush_imu,
                 prepare=self._follow_owned,
@@ -1197,7 +1201,10 @@ class NavigationService:
             )
             present.start()
             self.service.announce()
-            threading.Thread(target=self._become_ready, name="kernel-ready", daemon=True).start()
+            if not self.ready.is_set():
+                threading.Thread(
+                    target=self._become_ready, name="kernel-ready", daemon=True
+                ).start()
             self.service.wait()
             present.close()
             watcher.close()

@@ -316,7 +316,6 @@ class Recorder:
             key, payload, _ = entries[index]
             log.error("write_failed key=%s bytes=%d error=%r", key, len(payload), exc)
         self.recorder_lost += len(failed)
-        self.written += len(entries) - len(failed)
         skip = {index for index, _ in failed}
         if skip:
             bulk = {key: _written(group, skip) for key, group in bulk.items()}
@@ -340,6 +339,8 @@ class Recorder:
             self._after_bulk(key, group, done[key], len(group.rows), entries, copies)
         for index, exc in self.writer.write_many(copies):
             log.error("write_failed key=%s error=%r", copies[index][0], exc)
+        # counted last: a status that shows a batch written shows its raw and lost counts too
+        self.written += len(entries) - len(failed)
 
     def _after_bulk(
         self,
