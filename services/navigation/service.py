@@ -154,9 +154,7 @@ class DeviceNavigation:
         """Keep the corrected field of each sample with its packet counter (the newest
         FIELD_MEMORY), for the imu sample of that counter or the first one after it."""
         self.last_mag_host = time.monotonic()
-        n = len(block)
-        self.bank.add_fields(
-            np.full(n, self.slot, dtype=np.int64),
+        self._add_fields(
             np.ascontiguousarray(block.counter, dtype=np.int64),
             np.ascontiguousarray(block.magnetic_field, dtype=np.float64),
         )
@@ -1042,10 +1040,14 @@ class NavigationService:
         rows: list[int] = []
         slots: list[int] = []
         for dev, items in pending.items():
-            holding = self._entry(dev)[0].holding
-            if columns is not None and not holding and all(type(item) is int for item in items):
+            navigation = self._entry(dev)[0]
+            if (
+                columns is not None
+                and not navigation.holding
+                and all(type(item) is int for item in items)
+            ):
                 rows.extend(items)
-                slots.extend([self._entry(dev)[0].slot] * len(items))
+                slots.extend([navigation.slot] * len(items))
                 continue
             for block in _blocks_of_items(columns, items):
                 try:
