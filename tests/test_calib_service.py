@@ -33,6 +33,7 @@ pytestmark = pytest.mark.e2e
 
 DEV = "simdev"
 BLOCK = 50
+HANDOVER_LIMIT_S = 2.0
 
 
 class Feeder:
@@ -377,12 +378,14 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
     services = {name: serve(name) for name in names}
     session = zenoh.open(bus.make_config(mode="peer", listen=[], connect=[router_endpoint]))
     corrected: dict[str, list[np.ndarray]] = {d: [] for d in chosen}
+    arrived: dict[str, list[float]] = {d: [] for d in chosen}
     lock = threading.Lock()
 
     def on_corrected(sample: zenoh.Sample) -> None:
         block = messages.decode(bus.sample_bytes(sample), "mag")
         with lock:
             corrected[block.device].append(np.asarray(block.counter))
+            arrived[block.device].append(time.monotonic())
 
     session.declare_subscriber("magstep/dev/*/mag/corrected", on_corrected)
     feeders = [Feeder(session, {"full": data}, device) for device in chosen]
@@ -417,8 +420,15 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
         )
         before = collect(router_endpoint, 1500, target)["samples"]
         os.killpg(services["cal-a"].pid, signal.SIGKILL)
+        killed = time.monotonic()
         services["cal-a"].wait(timeout=10)
         killed_at = len(counters(mine["cal-a"][1]))
+        session_back_s = session_taken_up_s(session, target, killed)
+        corrected_gap_s = longest_corrected_gap_s(arrived, lock, mine["cal-a"][1], killed)
+        print(f"\ncalibration hand-over after SIGKILL: the session collecting again in the "
+              f"survivor after {session_back_s:.2f} s; the killed instance's other device's "
+              f"longest gap between corrected blocks {corrected_gap_s:.2f} s")  # fmt: skip
+        assert session_back_s <= HANDOVER_LIMIT_S and corrected_gap_s <= HANDOVER_LIMIT_S
 
         # cal-b takes the session up from the store and goes on collecting it
         after = collect(router_endpoint, before + 500, target)
@@ -439,6 +449,37 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
         for process in services.values():
             stop_process(process)
         session.close()
+
+
+def session_taken_up_s(session: zenoh.Session, device: str, since: float) -> float:
+    """Seconds from ``since`` until a calibration instance answers that it collects the
+    device's session resumed from the store (asked every 20 ms, for at most 30 s)."""
+    key = f"{keys.calibration_session('magstep', device)}?action=status"
+    deadline = since + 30.0
+    while time.monotonic() < deadline:
+        for reply in session.get(key, timeout=1.0):
+            if reply.ok is not None:
+                answer = json.loads(bus.sample_bytes(reply.ok))
+                if answer.get("state") == "collecting" and answer.get("resumed_samples"):
+                    return time.monotonic() - since
+        time.sleep(0.02)
+    raise AssertionError(f"{device}: no instance took the session up within 30 s")
+
+
+def longest_corrected_gap_s(arrived, lock, device: str, event: float) -> float:
+    """The longest time between consecutive corrected blocks of ``device`` from 1 s before
+    ``event`` to 1 s after the first that came after it (waiting at most 30 s for that)."""
+
+    def times() -> np.ndarray:
+        with lock:
+            return np.array(arrived[device])
+
+    assert wait_until(lambda: np.any(times() > event), 30, 0.02), f"{device}: not corrected again"
+    first_after = times()[times() > event][0]
+    time.sleep(max(0.0, first_after + 1.0 - time.monotonic()))
+    around = times()
+    around = around[(around > event - 1.0) & (around < first_after + 1.0)]
+    return float(np.max(np.diff(around)))
 
 
 def test_the_recent_raw_readings_are_the_newest_in_order():
