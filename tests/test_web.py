@@ -372,3 +372,65 @@ def test_web_and_foxglove_say_so_when_their_port_is_taken(tmp_path, router_endpo
         fox = run_magstep("foxglove", "--connect", router_endpoint, "--listen", f"127.0.0.1:{port}")
     assert web.returncode == 1 and f"cannot listen on 127.0.0.1:{port}" in web.stderr
     assert fox.returncode == 1 and f"cannot listen on 127.0.0.1:{port}" in fox.stderr
+
+
+def test_a_status_asked_before_a_session_command_does_not_hide_its_answer(router_endpoint):
+    """The poller's status of a device, asked before an operator's stop and answered after
+    it, is older than the stop's answer and is not shown over it. A calibration stand-in on the
+    real bus answers status 0.6 s late with the state it had when asked, and stop at once."""
+    import threading
+    import time
+
+    import zenoh
+
+    from common import bus
+    from services.web.service import BusSide
+
+    device = "race01"
+    state_now = {"state": "collecting", "samples": 10}
+    key = keys.calibration_session("magstep", device)
+    conf = bus.make_config(mode="client", listen=[], connect=[router_endpoint])
+    side = BusSide(bus.BusSettings(connect=(router_endpoint,), listen=()))
+
+    def answer(query: zenoh.Query, late_s: float, value: dict) -> None:
+        time.sleep(late_s)
+        bus.reply_json(query, value, key)
+
+    def serve(queries) -> None:
+        for query in queries:
+            action = str(query.selector.parameters.get("action"))
+            if action == "stop":
+                state_now.update(state="idle", samples=0)
+                late_s = 0.0
+            else:
+                late_s = 0.6
+            value = dict(state_now, device=device)
+            threading.Thread(target=answer, args=(query, late_s, value), daemon=True).start()
+
+    with zenoh.open(conf) as session:
+        queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(16))
+        threading.Thread(target=serve, args=(queryable,), daemon=True).start()
+        side.service.start()
+        try:
+            with side.lock:
+                side.view.device(device)
+            assert wait_until(
+                lambda: session_state(side, device) is not None or side.poll_once(), 20, 0.2
+            )
+            poll = threading.Thread(target=side.poll_once)
+            poll.start()
+            time.sleep(0.2)
+            stopped = side.run_session_command(device, "stop", {})
+            poll.join(10)
+            shown = session_state(side, device)
+        finally:
+            side.close()
+            queryable.undeclare()
+    assert stopped["state"] == "idle"
+    assert shown == "idle", "the status asked before the stop hid the stop's answer"
+
+
+def session_state(side, device: str) -> str | None:
+    with side.lock:
+        session = side.view.devices[device].session
+    return session["state"] if session else None

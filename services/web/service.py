@@ -186,8 +186,8 @@ class BusSide:
                     for name in listed_devices(entry.get("details")):
                         self.view.device(name)
             self.view.expire(now)
-            devices = list(self.view.devices)
-        for device in devices:
+            commands = {name: track.session_commands for name, track in self.view.devices.items()}
+        for device, commands_before in commands.items():
             try:
                 answer = session_query(self.bus_settings, device, "status", session=session)
             except (QueryFailed, ValueError, RecursionError):
@@ -197,8 +197,9 @@ class BusSide:
                 log.warning("rejected device=%s reason=session answer is not a map", device)
                 answer = None
             with self.lock:
-                track = self.view.devices[device]
-                track.session = json_ready(answer)
+                track = self.view.devices.get(device)
+                if track is None or not track.status_answered(json_ready(answer), commands_before):
+                    continue
                 version = answer.get("active_version") if answer else None
                 if not isinstance(version, int) or isinstance(version, bool):
                     version = None
@@ -227,7 +228,7 @@ class BusSide:
         with self.lock:
             track = self.view.devices.get(device)
             if track is not None:
-                track.session = json_ready(answer)
+                track.command_answered(json_ready(answer))
                 self.view.changes += 1
         self.service.count(f"session_{action}")
         return answer

@@ -43,8 +43,23 @@ class DeviceTrack:
     last_stance: bool = False
     calibration: dict[str, Any] | None = None
     session: dict[str, Any] | None = None
+    session_commands: int = 0
     calibration_version_seen: int | None = None
     last_heading_update_t: float = -math.inf
+
+    def command_answered(self, answer: dict[str, Any] | None) -> None:
+        """A session command's answer: the newest session state."""
+        self.session = answer
+        self.session_commands += 1
+
+    def status_answered(self, answer: dict[str, Any] | None, commands_before: int) -> bool:
+        """A polled session status, asked when ``session_commands`` was ``commands_before``.
+        It is kept only if no command was answered since: an older status must not hide the
+        state a command left. True when kept."""
+        if commands_before != self.session_commands:
+            return False
+        self.session = answer
+        return True
 
     def first_seq(self) -> int:
         """Sequence number of the oldest point kept."""
