@@ -12,9 +12,12 @@ same run: a process that only receives the same imu stream (the floor of taking 
 in Python; measured alone before the services start, so that it takes no CPU from them) and the
 filter kernel alone on the same samples; and the wall time of a put beside a busy Python thread
 under CPython's 5 ms switch interval and the services' 1 ms (the wait for the GIL after a put).
-Then the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K,
-and the top entries of a profile of one navigation instance. The machine is shared: the figures
-move with its load; compare the ratios.
+Then the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K;
+a failover run (``--failover-devices``, two instances, the busier one SIGKILLed halfway through the
+window: the hand-over time of its devices, the longest step in device time between their poses,
+and the fastest foot speed between poses before and after, which a reset to the origin would make
+absurd); and the top entries of a profile of one navigation instance. The machine is shared: the
+figures move with its load; compare the ratios.
 
     .venv/bin/python bench/bench_pipeline.py                      # N = 1, 10, 25, 50; K = 1, 2
     .venv/bin/python bench/bench_pipeline.py --counts 50 --instances 2 --seconds 20
@@ -447,9 +450,12 @@ def run_config(
     fits: bool = True,
     block: int = 1,
     cpu_profiled: tuple[str, ...] = (),
+    kill_after_s: float | None = None,
 ) -> dict:
     """One (N, K) run; its figures; with ``cpu_profiled`` (labels of processes), a CPU
-    profile of each over the window (bench/cpu_profile.py, Linux perf)."""
+    profile of each over the window (bench/cpu_profile.py, Linux perf); with ``kill_after_s``,
+    the navigation instance with the most devices is SIGKILLed that long into the window and
+    ``result["failover"]`` says how its devices moved (``failover_figures``)."""
     folder.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     store = folder / "calibration.sqlite"
@@ -531,7 +537,21 @@ def run_config(
                 label: cpu_profile.record(pids[label], seconds, folder / f"{label}.perf")
                 for label in cpu_profiled
             }
-            time.sleep(seconds)
+            killed: dict[str, float] = {}
+            if kill_after_s is None:
+                time.sleep(seconds)
+            else:
+                time.sleep(kill_after_s)
+                victim, moved = busiest_navigation(statuses(session, names))
+                killed[victim] = cpu_s(pids[victim])
+                threads_before.pop(victim)
+                os.killpg(procs[victim].pid, signal.SIGKILL)
+                killed_at = time.time()
+                procs[victim].wait(10)
+                pids.pop(victim)
+                names.pop(victim)
+                dead = procs.pop(victim)
+                time.sleep(seconds - kill_after_s)
             after = {label: cpu_s(pid) for label, pid in pids.items()}
             threads_after = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_end = time.time()
@@ -548,7 +568,10 @@ def run_config(
     finally:
         for label in reversed(list(procs)):
             stop(procs[label])
+        if kill_after_s is not None and "dead" in locals():
+            stop(dead)
     sent = np.load(folder / "sent.npy")
+    after.update(killed)
     result["cpu"] = {label: (after[label] - before[label]) / seconds for label in after}
     result["cpu"][FLOOR_LABEL] = floor_cpu
     imu_msgs, mag_msgs = sends_between(sent, window_start, window_end)
@@ -630,14 +653,75 @@ def run_config(
         imu_sent=imu_sent,
         folder=folder,
     )
+    if killed:
+        lost.pop("navigation")  # the killed instance's counts went with it
+        lost.pop("mag/corrected", None)
+        survivor = next(s for label, s in final.items() if label.startswith("navigation"))
+        result["failover"] = failover_figures(arrivals, moved, killed_at, survivor)
+        result["failover"]["victim"] = next(iter(killed))
     result["holds"] = bool(
-        len(latencies)
+        not killed
+        and len(latencies)
         and result["latency_ms"][1] <= P99_LIMIT_MS
         and all(v == 0 for v in lost.values())
         and behind < BEHIND_LIMIT_S
         and result["all_posed"]
     )
     return result
+
+
+def busiest_navigation(found: dict[str, messages.Status]) -> tuple[str, set[str]]:
+    """The label of the navigation instance that navigates the most devices, and its devices."""
+    owned = {
+        label: set(status.details.get("devices", {}))
+        for label, status in found.items()
+        if label.startswith("navigation")
+    }
+    victim = max(owned, key=lambda label: len(owned[label]))
+    return victim, owned[victim]
+
+
+def failover_figures(
+    arrivals: list[tuple[float, bytes]], moved: set[str], killed_at: float, survivor
+) -> dict:
+    """How the devices of a killed instance moved: per device, the longest time between poses
+    arriving from 1 s before the kill to 3 s after it (the hand-over), the longest stretch of
+    device time between consecutive poses from then on (the new owner runs the samples fetched
+    from the backfill without poses, so what the old owner had not posed before it died has
+    none), and the fastest foot speed between consecutive poses before and after the kill (a
+    filter reset to the origin would show as a jump); the survivor's hand-over counters."""
+    poses: dict[str, list[tuple[float, float, np.ndarray]]] = {d: [] for d in moved}
+    for arrived, payload in arrivals:
+        pose = messages.decode(payload, "pose")
+        if pose.device in poses:
+            poses[pose.device].append(
+                (arrived, float(pose.t_device[-1]), pose.position[-1, :2].copy())
+            )
+    gaps, device_gaps, speed_before, speed_after = [], [], [], []
+    for rows in poses.values():
+        rows.sort(key=lambda row: row[0])
+        arrived = np.array([row[0] for row in rows])
+        t_device = np.array([row[1] for row in rows])
+        position = np.array([row[2] for row in rows])
+        around = (arrived > killed_at - 1.0) & (arrived < killed_at + 3.0)
+        gaps.append(float(np.max(np.diff(arrived[around]))) if np.sum(around) > 1 else np.inf)
+        order = np.argsort(t_device)
+        later = order[arrived[order] > killed_at - 1.0]
+        device_gaps.append(float(np.max(np.diff(t_device[later]))) if len(later) > 1 else np.inf)
+        speed = np.linalg.norm(np.diff(position[order], axis=0), axis=1) / np.maximum(
+            np.diff(t_device[order]), 1e-3
+        )
+        was_before = arrived[order][1:] < killed_at
+        speed_before.append(float(np.max(speed[was_before], initial=0.0)))
+        speed_after.append(float(np.max(speed[~was_before], initial=0.0)))
+    return {
+        "moved": len(moved),
+        "gap_s": (float(np.median(gaps)), float(np.max(gaps))) if gaps else (np.nan, np.nan),
+        "device_gap_s": float(np.max(device_gaps, initial=0.0)),
+        "speed_m_s": (max(speed_before, default=0.0), max(speed_after, default=0.0)),
+        "handovers": survivor.counters.get("handovers", 0),
+        "backfilled": survivor.counters.get("backfilled_samples", 0),
+    }
 
 
 def bus_budget(
@@ -662,12 +746,18 @@ def bus_budget(
     }
 
 
+def verdict(r: dict) -> str:
+    if "failover" in r:
+        return "(failover run: not judged)"
+    return "holds" if r["holds"] else "DOES NOT HOLD"
+
+
 def print_result(r: dict) -> None:
     p50, p99 = r["latency_ms"]
     lost = " ".join(f"{k}={v}" for k, v in r["lost"].items())
     print(f"N={r['n']:>3} K={r['k']}  pose latency p50 {p50:6.2f} ms  p99 {p99:7.2f} ms  "
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
-          f"{'holds' if r['holds'] else 'DOES NOT HOLD'}")  # fmt: skip
+          f"{verdict(r)}")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
           f"({r['mag_late']} after their imu sample; {r['mag_dropped']} dropped: late for a "
@@ -699,6 +789,21 @@ def print_result(r: dict) -> None:
           f"{100 * b['receivers']:.0f}% ({b['receiver_us']:.1f} us each); left of the machine for "
           f"the services' own work {100 * b['left']:.0f}% = {b['left_us_per_sample']:.1f} us CPU "
           "per imu sample")  # fmt: skip
+
+
+def print_failover(r: dict, kill_after_s: float) -> None:
+    f = r["failover"]
+    print(f"failover run: N={r['n']} K={r['k']}, {f['victim']} SIGKILLed {kill_after_s:.1f} s "
+          f"into the window with {f['moved']} devices")  # fmt: skip
+    print(f"          hand-over: longest time between a moved device's poses around the kill "
+          f"{f['gap_s'][0]:.2f} s (median over the moved devices), {f['gap_s'][1]:.2f} s (worst); "
+          f"longest stretch of device time without a pose {1e3 * f['device_gap_s']:.0f} ms; "
+          f"the survivor counted {f['handovers']} hand-overs and {f['backfilled']} samples "
+          "fetched from the backfill")  # fmt: skip
+    print(
+        f"          no jump: fastest foot between consecutive poses of the moved devices "
+        f"{f['speed_m_s'][0]:.1f} m/s before the kill, {f['speed_m_s'][1]:.1f} m/s after"
+    )
 
 
 def profile_top(folder: Path, entries: int) -> None:
@@ -745,6 +850,11 @@ def main() -> int:
     parser.add_argument(
         "--recorder", action="store_true",
         help="run the recorder too (every stream; its publishers wait for it: BLOCK)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--failover-devices", type=int, default=25,
+        help="N of a run with two instances, the one with the most devices SIGKILLed halfway "
+        "through the window (the hand-over under load); 0: none",
     )  # fmt: skip
     parser.add_argument("--publish", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--put-probe", type=float, help=argparse.SUPPRESS)
@@ -812,6 +922,14 @@ def main() -> int:
         for k in instances:
             held = [r["n"] for r in results if r["k"] == k and r["holds"]]
             print(f"largest N that holds with K={k}: {max(held) if held else 'none'}")
+        if args.failover_devices:
+            result = run_config(
+                args.failover_devices, 2, args.seconds, args.rate, Path(tmp) / "failover", False,
+                args.recorder, block=args.block, kill_after_s=args.seconds / 2,
+            )  # fmt: skip
+            print_failover(result, args.seconds / 2)
+            print_result(result)
+            sys.stdout.flush()
         idle = run_config(10, 1, args.seconds, args.rate, Path(tmp) / "idle", False, False, False)
         print(
             f"calibration idle (no session, no fit), N=10: "
