@@ -165,6 +165,14 @@ FIELDS: dict[str, tuple[Field, ...]] = {
             required=False,
             doc="packet counter of the first sample of the stance going on",
         ),
+        Field(
+            "counters",
+            "map",
+            per_sample=False,
+            required=False,
+            doc="the filter's counters at this sample (name -> count, common.ins.kernel.COUNTERS), "
+            "which the next owner counts on from",
+        ),
     ),
     "calibration": (
         Field("device", "str", per_sample=False),
@@ -318,6 +326,7 @@ class NavState(Message):
     stance_field: np.ndarray | None = None
     stance_field_count: int | None = None
     stance_counter0: int | None = None
+    counters: dict | None = None
 
 
 @dataclass

@@ -3,12 +3,14 @@ the filter state another instance carries on from."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from common import messages, placement
 from common.ins import kernel as K
-from common.ins.filter import Navigator, NavParams, navigate
+from common.ins.filter import Navigator, NavParams, carried_counters, navigate
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, simulate
 from services.navigation.service import MAG_PAIR_COUNTS, DeviceNavigation
@@ -112,6 +114,54 @@ def test_state_message_round_trips_and_another_filter_carries_on_exactly(walk):
     assert gap < 0.05, gap
 
 
+def test_the_counters_go_on_from_the_state_as_in_the_filter_that_never_stopped(walk):
+    """A filter restored from a state counts on from that state's counters: at the end of the
+    walk its steps and samples received are those of the uninterrupted filter, its zero-velocity
+    updates all but the few its emptied detector window misses."""
+    whole = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    half = len(walk.t) // 2
+    whole.add_imu(block_of(walk, 0, half))
+    wire = messages.decode(messages.encode(whole.state_message("nav-a")), "nav_state")
+    counters = whole.navigator.counters()
+    assert wire.counters["steps"] > 0
+    assert wire.counters == {k: v for k, v in counters.items() if k != "processed"}
+    later = block_of(walk, half, len(walk.t))
+    taken = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    taken.restore(wire)
+    taken.add_imu(messages.take(later, later.t_device > wire.t_device))
+    whole.add_imu(later)
+    counted = ("steps", "received", "gaps", "mag_used")
+    taken_counts, whole_counts = taken.navigator.counters(), whole.navigator.counters()
+    assert {k: taken_counts[k] for k in counted} == {k: whole_counts[k] for k in counted}
+    # the restored detector's window starts empty: a few updates at the restore are not made
+    missed = whole_counts["zupt_updates"] - taken_counts["zupt_updates"]
+    assert 0 <= missed < 40 and taken_counts["zupt_updates"] > 1000
+    # a state from an instance that sends no counters (an older one) restores with none
+    older = dataclasses.replace(wire, counters=None)
+    fresh = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    fresh.restore(older)
+    assert fresh.navigator.counters()["steps"] == 0
+
+
+@pytest.mark.parametrize(
+    "counters, reason",
+    [
+        ([1, 2], "map of name to count"),
+        ({"steps": -1}, "whole count"),
+        ({"steps": 1.5}, "whole count"),
+        ({"steps": True}, "whole count"),
+        ({"steps": 1 << 60}, "whole count"),
+    ],
+)
+def test_a_state_with_bad_counters_is_refused_naming_them(counters, reason):
+    with pytest.raises(ValueError, match=reason):
+        carried_counters(counters)
+
+
+def test_counters_a_newer_filter_sends_are_left_out():
+    assert carried_counters({"steps": 3, "from_the_future": 9}) == {"steps": 3}
+
+
 def test_nav_state_refuses_a_malformed_payload():
     device = DeviceNavigation.alone("d", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
     device.add_imu(imu_block(0, 300))
@@ -177,15 +227,14 @@ def test_a_hand_over_late_in_a_stance_carries_the_stance_field_so_far(walk):
     state = messages.decode(messages.encode(giver.state_message("a")), "nav_state")
     assert state.stance and state.stance_field_count >= 10
     assert state.stance_counter0 is not None and state.stance_counter0 < late_in_stance
-    used_at_hand_over = giver.navigator.counters()["mag_used"]
     taker = alone()
     taker.restore(state)
     first = int(np.searchsorted(walk.t, state.t_device, side="right"))
     assert 0 < late_in_stance - first < 4 * NavParams().mag_min_samples
     fed_with_fields(taker, walk, first, n)
     fed_with_fields(giver, walk, late_in_stance, n)
-    taken_used = taker.navigator.counters()["mag_used"]
-    assert taken_used == giver.navigator.counters()["mag_used"] - used_at_hand_over > 0
+    # the taker counts on from the giver's counters: its heading updates are the giver's
+    assert taker.navigator.counters()["mag_used"] == giver.navigator.counters()["mag_used"] > 0
     yaw = [K.yaw_of_quat(d.navigator.snapshot()["quaternion"]) for d in (giver, taker)]
     assert abs(np.degrees(np.angle(np.exp(1j * (yaw[1] - yaw[0]))))) < 0.5
     end = [d.navigator.snapshot()["position"] for d in (giver, taker)]

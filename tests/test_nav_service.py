@@ -520,3 +520,23 @@ def test_fields_that_come_while_a_device_is_taken_up_count_as_if_in_time(router_
         assert navigation.navigator.counters()["mag_used"] >= 5
         assert not navigation.holding
         assert "magstep/dev/foot1/imu" in service._steady_keys()
+
+
+def test_a_state_with_bad_counters_is_refused_and_a_good_one_kept(router_endpoint):
+    """A nav/state from another instance whose counters are not whole counts is refused with
+    the reason, and not kept for a hand-over; the same state with good counters is kept."""
+    import dataclasses
+
+    t, acc, gyr = walk_like(1, 400.0)
+    giver = DeviceNavigation.alone("foot1", NavParams(), max_rate_hz=1e6, restart_gap_s=2.0)
+    giver.add_imu(imu_block(t[:2400], acc[:2400], gyr[:2400], 0))
+    state = giver.state_message("elsewhere")
+    assert state is not None, "the filter did not align"
+    key = "magstep/dev/foot1/nav/state"
+    with ready_navigation(router_endpoint, instance="here") as service:
+        bad = dataclasses.replace(state, counters={**state.counters, "steps": -3})
+        with pytest.raises(messages.PayloadError, match="counter 'steps' must be a whole count"):
+            service.on_state(key, bad)
+        assert "foot1" not in service.states
+        service.on_state(key, state)
+        assert service.states["foot1"].counters == state.counters

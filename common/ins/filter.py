@@ -394,12 +394,13 @@ class Navigator:
         values["heading_from_mag"] = bool(si[K.ISTATE.heading_from_mag])
         values["covariance"] = self._P.copy()
         values.update(_stance_field_of(sf, si))
+        values["counters"] = {name: int(si[K.COUNTER_NAMES[name]]) for name in CARRIED_COUNTERS}
         return values
 
     def restore(self, state: dict) -> None:
         """Carry on from a snapshot (of this filter or another one): aligned, at its position,
-        velocity, attitude, biases and covariance, the next sample integrated from its time.
-        The detector window starts empty."""
+        velocity, attitude, biases and covariance, the next sample integrated from its time,
+        its counters counted on from (``carried_counters``). The detector window starts empty."""
         self.reset()
         sf, si = self._sf, self._si
         for name, start, width in _VECTOR_STATE:
@@ -420,6 +421,8 @@ class Navigator:
             sf[K.FSTATE.stance_mag_n] = float(count)
         if state["stance"] and state.get("stance_counter0") is not None:
             sf[K.FSTATE.stance_counter0] = float(state["stance_counter0"])
+        for name, count in carried_counters(state.get("counters")).items():
+            si[K.COUNTER_NAMES[name]] = count
         sf[K.FSTATE.detector_prev_t] = sf[K.FSTATE.prev_t]
         K.set_stance_hold(self._prm, si, sf[K.FSTATE.nominal_dt])
         self._P[:, :] = np.asarray(state["covariance"], dtype=np.float64)
@@ -431,6 +434,29 @@ class Navigator:
     @property
     def last_time(self) -> float:
         return float(self._sf[K.FSTATE.last_t])
+
+
+MAX_CARRIED_COUNT = 1 << 53
+CARRIED_COUNTERS = tuple(name for name in K.COUNTERS if name != "processed")
+"""The counters a snapshot carries: all but ``processed``, which is also the detector ring's
+read position and starts again with the ring."""
+
+
+def carried_counters(counters: object) -> dict[str, int]:
+    """The filter counters a snapshot carries (its ``counters``: name -> count), those of
+    CARRIED_COUNTERS; other names (a newer filter's) are left out. None carries none.
+    ValueError for anything but a map of whole counts in [0, 2**53)."""
+    if counters is None:
+        return {}
+    if not isinstance(counters, dict):
+        raise ValueError(f"counters must be a map of name to count, not {type(counters).__name__}")
+    carried = {}
+    for name, count in counters.items():
+        if type(count) is not int or not 0 <= count < MAX_CARRIED_COUNT:
+            raise ValueError(f"counter {name!r} must be a whole count in [0, 2**53), not {count!r}")
+        if name in CARRIED_COUNTERS:
+            carried[name] = count
+    return carried
 
 
 def navigate(

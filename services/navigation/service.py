@@ -52,7 +52,7 @@ from common.ins.bank import (
     FilterBank,
     field_release_steps,
 )
-from common.ins.filter import Navigator, NavParams
+from common.ins.filter import Navigator, NavParams, carried_counters
 from common.ins.kernel import N_OUT
 from common.ins.pose_row import PoseEncoder
 from common.limits import DEFAULT_LIMITS, Limits, check_message
@@ -1156,6 +1156,10 @@ class NavigationService:
             raise messages.PayloadError(f"state of {state.device!r} on {key}")
         if state.instance == self.instance:
             return
+        try:
+            carried_counters(state.counters)
+        except ValueError as exc:
+            raise messages.PayloadError(f"state of {state.device}: {exc}") from None
         if state.device in self.states or len(self.states) < self.service.limits.max_devices:
             self.states[state.device] = state
 
