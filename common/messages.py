@@ -170,8 +170,8 @@ FIELDS: dict[str, tuple[Field, ...]] = {
             "map",
             per_sample=False,
             required=False,
-            doc="the filter's counters at this sample (name -> count, common.ins.kernel.COUNTERS), "
-            "which the next owner counts on from",
+            doc="the filter's counters at this sample (name -> count, "
+            "common.ins.filter.CARRIED_COUNTERS), which the next owner counts on from",
         ),
     ),
     "calibration": (

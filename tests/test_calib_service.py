@@ -396,12 +396,19 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
         return np.concatenate(blocks) if blocks else np.zeros(0, dtype=np.int64)
 
     def both_live() -> bool:
-        for reply in session.get("magstep/status/calibration/*", timeout=2.0):
+        """Both instances answer status, and each lists both as live."""
+        answered = set()
+        replies = session.get(
+            "magstep/status/calibration/*",
+            timeout=2.0,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in replies:
             if reply.ok is not None:
                 answer = messages.decode(bus.sample_bytes(reply.ok), "status")
-                if answer.details.get("instances") != sorted(names):
-                    return False
-        return True
+                if answer.details.get("instances") == sorted(names):
+                    answered.add(answer.instance)
+        return answered == set(names)
 
     try:
         assert wait_until(both_live, 60, 0.5), [
