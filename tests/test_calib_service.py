@@ -28,6 +28,8 @@ from conftest import (
 
 from common import bulk_decode, bus, keys, messages
 from common.calibration import synthetic as syn
+from services.calibration.client import QueryFailed, session_query
+from services.status import collect_status
 
 pytestmark = pytest.mark.e2e
 
@@ -397,17 +399,12 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
 
     def both_live() -> bool:
         """Both instances answer status, and each lists both as live."""
-        answered = set()
-        replies = session.get(
-            "magstep/status/calibration/*",
-            timeout=2.0,
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
-        for reply in replies:
-            if reply.ok is not None:
-                answer = messages.decode(bus.sample_bytes(reply.ok), "status")
-                if answer.details.get("instances") == sorted(names):
-                    answered.add(answer.instance)
+        answered = {
+            entry["instance"]
+            for entry in collect_status(session, "magstep", timeout_s=2.0)
+            if entry["service"] == "calibration"
+            and entry["details"].get("instances") == sorted(names)
+        }
         return answered == set(names)
 
     try:
@@ -461,14 +458,14 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
 def session_taken_up_s(session: zenoh.Session, device: str, since: float) -> float:
     """Seconds from ``since`` until a calibration instance answers that it collects the
     device's session resumed from the store (asked every 20 ms, for at most 30 s)."""
-    key = f"{keys.calibration_session('magstep', device)}?action=status"
     deadline = since + 30.0
     while time.monotonic() < deadline:
-        for reply in session.get(key, timeout=1.0):
-            if reply.ok is not None:
-                answer = json.loads(bus.sample_bytes(reply.ok))
-                if answer.get("state") == "collecting" and answer.get("resumed_samples"):
-                    return time.monotonic() - since
+        try:
+            answer = session_query(bus.BusSettings(), device, "status", session=session)
+        except QueryFailed:
+            answer = {}
+        if answer.get("state") == "collecting" and answer.get("resumed_samples"):
+            return time.monotonic() - since
         time.sleep(0.02)
     raise AssertionError(f"{device}: no instance took the session up within 30 s")
 
