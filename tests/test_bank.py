@@ -11,6 +11,7 @@ from common.ins import kernel as K
 from common.ins.bank import (
     EVENT_RESTARTED,
     EVENT_STATE_DUE,
+    FIELD_MEMORY,
     SLOT,
     SLOT_INT,
     FilterBank,
@@ -184,15 +185,16 @@ def test_a_clock_jump_restarts_that_device_only_and_flags_it(walks):
 def test_fields_pair_with_their_counter_or_the_first_sample_after_it_and_are_bounded():
     bank = bank_of(1)
     slot = one(bank.take_slot())
-    values = np.tile([20.0, 0.0, -40.0], (100, 1))
-    bank.add_fields(np.full(100, slot[0]), np.arange(100), values)
-    assert len(bank.waiting_fields(0)) == 64
+    total = FIELD_MEMORY + 36
+    values = np.tile([20.0, 0.0, -40.0], (total, 1))
+    bank.add_fields(np.full(total, slot[0]), np.arange(total), values)
+    assert len(bank.waiting_fields(0)) == FIELD_MEMORY
     assert bank.waiting_fields(0)[0][0] == 36
     t = np.array([0.0])
     bank.step(slot, t, np.array([[0.0, 0.0, 9.8]]), np.zeros((1, 3)), one(40))
     assert bank.XI[0, SLOT_INT.paired] == 1
     assert [c for c, _ in bank.waiting_fields(0)][:2] == [41, 42]
-    bank.step(slot, t + 0.01, np.array([[0.0, 0.0, 9.8]]), np.zeros((1, 3)), one(200))
+    bank.step(slot, t + 0.01, np.array([[0.0, 0.0, 9.8]]), np.zeros((1, 3)), one(total + 100))
     assert bank.waiting_fields(0) == []
     assert bank.navigator(0).counters()["mag_invalid"] == 1
 
@@ -353,11 +355,29 @@ def test_every_field_given_is_used_dropped_or_still_waiting(magnetic_walk, late_
         assert counters["mag_dropped"] > 100
 
 
+def test_fields_seconds_ahead_of_their_samples_all_pair(walks):
+    """A filter whose imu runs 5 s behind its corrected fields (an instance working through a
+    backlog while the fields come on time through calibration): every field waits for its
+    sample and pairs with it, none is dropped."""
+    t, acc, gyr, _ = walks[0]
+    n = int(5.0 * RATE_HZ)
+    assert len(t) >= n
+    bank = bank_of(1)
+    slot = bank.take_slot()
+    ahead = np.arange(0, n, 4)
+    bank.add_fields(np.full(len(ahead), slot), ahead, np.tile([20.0, 0.0, -40.0], (len(ahead), 1)))
+    assert len(bank.waiting_fields(slot)) == len(ahead)
+    for start in range(0, n, 16):
+        part = slice(start, start + 16)
+        bank.step(np.full(16, slot), t[part], acc[part], gyr[part], np.arange(start, start + 16))
+    assert bank.navigator(slot).counters()["mag_dropped"] == 0
+    assert int(bank.XI[slot, SLOT_INT.paired]) == len(ahead)
+    assert bank.waiting_fields(slot) == []
+
+
 def test_fields_pushed_out_or_repeated_count_as_dropped(walks):
     """More fields than FIELD_MEMORY ahead of the samples: the oldest are pushed out; a
     counter's field given twice pairs once: both counted as dropped, nothing unaccounted."""
-    from common.ins.bank import FIELD_MEMORY
-
     t, acc, gyr, _ = walks[0]
     bank = bank_of(1)
     slot = bank.take_slot()

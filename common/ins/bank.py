@@ -61,8 +61,11 @@ SETTING = layout(
 )
 EVENT_STATE_DUE = 1
 EVENT_RESTARTED = 2
-FIELD_MEMORY = 64
-"""Corrected fields kept per device while they wait for their imu sample (the newest)."""
+FIELD_MEMORY = 1024
+"""Corrected fields kept per device while they wait for their imu sample (the newest): about
+10 s of a 100 Hz magnetometer, so that a filter whose imu runs seconds behind its corrected
+fields (a navigation instance working through a backlog; the fields come through calibration on
+their own path) still pairs each one when its sample comes. 32 KiB per slot."""
 
 
 def field_release_steps(
