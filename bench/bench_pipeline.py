@@ -651,6 +651,10 @@ def run_config(
         steps=devices_total("steps"),
         heading_refused=devices_total("mag_rejected_heading"),
         imu_sent=imu_sent,
+        navigation_dropped={
+            name: sum(s.counters.get(name, 0) for s in navs)
+            for name in ("dropped_while_taking_up", "dropped_before_ready")
+        },
         folder=folder,
     )
     if killed:
@@ -755,6 +759,13 @@ def verdict(r: dict) -> str:
 def print_result(r: dict) -> None:
     p50, p99 = r["latency_ms"]
     lost = " ".join(f"{k}={v}" for k, v in r["lost"].items())
+    dropped = ", ".join(f"{k} {v}" for k, v in r["navigation_dropped"].items() if v)
+    lost += f" (navigation counted: {dropped})" if dropped else ""
+    posed = (
+        f"every device posed {r['take_up_s']:.1f} s after the first put"
+        if r["all_posed"]
+        else f"NOT every device posed within {TAKE_UP_S:.0f} s of the first put"
+    )
     print(f"N={r['n']:>3} K={r['k']}  pose latency p50 {p50:6.2f} ms  p99 {p99:7.2f} ms  "
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{verdict(r)}")  # fmt: skip
@@ -764,8 +775,7 @@ def print_result(r: dict) -> None:
           f"stance that had ended, or too old for any sample); heading updates from the "
           f"magnetometer {r['heading_updates']} in {r['steps']} steps ({r['heading_refused']} "
           f"refused by the heading gate); imu samples per "
-          f"message {r['samples_per_imu_message']:.2f}; every device posed "
-          f"{r['take_up_s']:.1f} s after the first put")  # fmt: skip
+          f"message {r['samples_per_imu_message']:.2f}; {posed}")  # fmt: skip
     if r["walk_ended_in_window"]:
         print("          the walk ended inside the measured window: the figures cover less")
     cpu = "  ".join(f"{label} {100 * v:5.1f}%" for label, v in r["cpu"].items())

@@ -540,3 +540,44 @@ def test_a_state_with_bad_counters_is_refused_and_a_good_one_kept(router_endpoin
         assert "foot1" not in service.states
         service.on_state(key, state)
         assert service.states["foot1"].counters == state.counters
+
+
+def test_a_device_taken_up_slowly_keeps_every_sample_that_came_after_its_backfill_was_asked():
+    """Standby: before the backfill is asked, blocks older than HANDOVER_BUFFER_S are forgotten
+    (the range asked starts before the first kept); once asked none is, however long the take
+    waits (the backfill ends before the first kept, so a forgotten block would be a gap), up to
+    STANDBY_MAX_SAMPLES, beyond which the oldest go and are counted."""
+    from services.navigation.service import HANDOVER_BUFFER_S, STANDBY_MAX_SAMPLES, Standby
+
+    def block(counter: int, n: int = 1) -> messages.ImuBlock:
+        c = np.arange(counter, counter + n)
+        return messages.ImuBlock(
+            device="0A000001", t_device=c / 400.0, counter=c, t_host=c / 400.0,
+            acc=np.tile([0.0, 0.0, 9.8], (n, 1)), gyr=np.zeros((n, 3)),
+        )  # fmt: skip
+
+    standby = Standby()
+    assert standby.keep([block(0)], now=0.0) == 0
+    assert standby.keep([block(1)], now=HANDOVER_BUFFER_S + 0.5) == 0
+    assert [int(b.counter[0]) for b in standby.live_blocks()] == [1]
+    standby.asked_at = HANDOVER_BUFFER_S + 0.5
+    for k in range(2, 12):
+        assert standby.keep([block(k)], now=HANDOVER_BUFFER_S + k) == 0
+    assert [int(b.counter[0]) for b in standby.live_blocks()] == list(range(1, 12))
+    dropped = standby.keep([block(100, STANDBY_MAX_SAMPLES - 5)], now=60.0)
+    assert dropped == 6
+    kept = standby.live_blocks()
+    assert sum(len(b) for b in kept) <= STANDBY_MAX_SAMPLES
+    assert (
+        int(kept[0].counter[0]) == 7 and int(kept[-1].counter[-1]) == 100 + STANDBY_MAX_SAMPLES - 6
+    )
+    assert standby.keep_fields(np.arange(3), np.ones((3, 3)), now=61.0) == 0
+    assert (
+        standby.keep_fields(
+            np.arange(3, STANDBY_MAX_SAMPLES + 3), np.ones((STANDBY_MAX_SAMPLES, 3)), now=62.0
+        )
+        == 3
+    )
+    assert standby.kept_fields()[0].tolist() == list(range(3, STANDBY_MAX_SAMPLES + 3))
+    standby.gained(70.0, None)
+    assert standby.keep([block(5000)], now=80.0) == 0 and len(standby.live_blocks()) == 1

@@ -68,6 +68,11 @@ MAG_ACTIVE_S = 2.0
 READY_BUFFER_SAMPLES = 120_000
 STATE_PERIOD_S = 0.5
 HANDOVER_BUFFER_S = 4.0
+STANDBY_MAX_SAMPLES = 4096
+"""imu samples (and as many corrected fields) a device being taken up keeps once its backfill
+is asked: all of them are needed, the backfill ending before the first, however long the take
+waits (about 10 s at 400 Hz; a one-sample block takes about 0.9 KB). Beyond, the oldest are
+dropped and counted (``dropped_while_taking_up``)."""
 TAKEOVER_WAIT_S = 0.5
 BACKFILL_TIMEOUT_S = 1.0
 NEW_DEVICE_BACKFILL_S = 1.0
@@ -78,7 +83,10 @@ ROUND_S = 0.001
 --handlers-only`, one device against 25), so a flush a millisecond carries what every device
 sent in that time instead of the one or two samples that came during the last flush."""
 IMU_CHANNEL_SAMPLES = 1024
-MAG_RING_SAMPLES = 256
+MAG_RING_SAMPLES = 1024
+"""Corrected-field payloads waiting per device for the subscription thread, the newest kept
+(a ring never holds calibration back): about 10 s at 100 Hz, as the filter bank's FIELD_MEMORY,
+so that a thread whose rounds take seconds while it works through a backlog loses none."""
 SERVICE = "navigation"
 OWNER_CACHE_PER_DEVICE = 4
 """Owners are remembered for at most this many names per device the service may hold, so a
@@ -332,11 +340,24 @@ def _imu_blocks(
     return blocks, refused
 
 
-def _forget_before(kept: deque, cutoff: float) -> None:
-    """Drop the entries of ``kept`` (arrival time first, oldest first) that came before
-    ``cutoff``."""
+def _forget_before(kept: deque, cutoff: float, samples: int) -> int:
+    """Drop the entries of ``kept`` (arrival time first, oldest first, then what has a length)
+    that came before ``cutoff``: the samples left of the ``samples`` they held."""
     while kept and kept[0][0] < cutoff:
-        kept.popleft()
+        samples -= len(kept.popleft()[1])
+    return samples
+
+
+def _bound_samples(kept: deque, samples: int, most: int) -> tuple[int, int]:
+    """Drop the oldest entries of ``kept`` (arrival time first, then what has a length) while
+    more than ``most`` of the ``samples`` they hold are kept, the newest always: the samples
+    kept and those dropped."""
+    dropped = 0
+    while samples > most and len(kept) > 1:
+        gone = len(kept.popleft()[1])
+        samples -= gone
+        dropped += gone
+    return samples, dropped
 
 
 def _in_time_order(blocks: list[messages.ImuBlock]) -> list[messages.ImuBlock]:
@@ -356,9 +377,9 @@ def _between(
 
 class Standby:
     """A device this instance is taking up: its imu blocks and corrected fields that came live
-    since (the last HANDOVER_BUFFER_S of them, host clock), when it was given this instance and
-    by whom, and the payloads fetched from the source's backfill (None until the fetch is
-    done)."""
+    since (until its backfill is asked the last HANDOVER_BUFFER_S of them, host clock; after,
+    all, up to STANDBY_MAX_SAMPLES), when it was given this instance and by whom, and the
+    payloads fetched from the source's backfill (None until the fetch is done)."""
 
     def __init__(self) -> None:
         self.blocks: deque[tuple[float, messages.ImuBlock]] = deque()
@@ -368,18 +389,36 @@ class Standby:
         self.asked_at: float | None = None
         self.asked: tuple[int, int] | None = None
         self.backfill: list[bytes] | None = None
+        self._samples = 0
+        self._field_samples = 0
 
-    def keep(self, blocks: list[messages.ImuBlock], now: float) -> None:
-        """Keep ``blocks``, which came at ``now`` (host clock, s), and forget the kept ones
-        older than HANDOVER_BUFFER_S."""
+    def keep(self, blocks: list[messages.ImuBlock], now: float) -> int:
+        """Keep ``blocks``, which came at ``now`` (host clock, s): before the backfill is
+        asked, forget the kept ones older than HANDOVER_BUFFER_S (the range asked starts before
+        the first kept); after, forget none but the oldest beyond STANDBY_MAX_SAMPLES. The
+        number of samples dropped after the ask (lost to the filter)."""
         self.blocks.extend((now, block) for block in blocks)
-        _forget_before(self.blocks, now - HANDOVER_BUFFER_S)
+        self._samples += sum(len(block) for block in blocks)
+        if self.asked_at is None:
+            self._samples = _forget_before(self.blocks, now - HANDOVER_BUFFER_S, self._samples)
+            return 0
+        self._samples, dropped = _bound_samples(self.blocks, self._samples, STANDBY_MAX_SAMPLES)
+        return dropped
 
-    def keep_fields(self, counter: np.ndarray, values: np.ndarray, now: float) -> None:
+    def keep_fields(self, counter: np.ndarray, values: np.ndarray, now: float) -> int:
         """Keep corrected fields (counters (m,), fields (m, 3)) that came at ``now``, as
-        ``keep`` keeps blocks."""
+        ``keep`` keeps blocks; the number dropped after the ask."""
         self.fields.append((now, counter, values))
-        _forget_before(self.fields, now - HANDOVER_BUFFER_S)
+        self._field_samples += len(counter)
+        if self.asked_at is None:
+            self._field_samples = _forget_before(
+                self.fields, now - HANDOVER_BUFFER_S, self._field_samples
+            )
+            return 0
+        self._field_samples, dropped = _bound_samples(
+            self.fields, self._field_samples, STANDBY_MAX_SAMPLES
+        )
+        return dropped
 
     def kept_fields(self) -> tuple[np.ndarray, np.ndarray]:
         """The fields kept: counters (m,) int64 and fields (m, 3), in arrival order."""
@@ -398,6 +437,7 @@ class Standby:
         """Given this instance at ``now`` by ``previous_owner`` (None: by no live instance)."""
         self.blocks.clear()
         self.fields.clear()
+        self._samples = self._field_samples = 0
         self.gained_at = now
         self.previous_owner = previous_owner
         self.asked_at = None
@@ -814,7 +854,9 @@ class NavigationService:
         blocks, refused = _imu_blocks(payloads, self.service.limits)
         for exc in refused:
             self.service.reject(keys.imu(self.service.namespace, dev), exc)
-        standby.keep(blocks, now)
+        dropped = standby.keep(blocks, now)
+        if dropped:
+            self.service.count("dropped_while_taking_up", dropped)
         if standby.backfill is None:
             if standby.asked_at is None and self._ready_to_take(standby, dev):
                 self._ask_backfill(dev, standby)
@@ -1017,7 +1059,11 @@ class NavigationService:
             values = columns.contiguous("magnetic_field")[index]
         else:
             counter, values = result.counter, result.magnetic_field
-        standby.keep_fields(np.asarray(counter), np.asarray(values, dtype=np.float64), now)
+        dropped = standby.keep_fields(
+            np.asarray(counter), np.asarray(values, dtype=np.float64), now
+        )
+        if dropped:
+            self.service.count("mag_dropped_while_taking_up", dropped)
         self.service.count("mag_kept_for_take_up", len(counter))
 
     def flush_imu(self) -> None:
