@@ -3,7 +3,10 @@ one imu sample, a corrected mag sample every fourth) through DeviceNavigation, a
 filter alone (Navigator.push_rows, one sample per call) in the same run.
 
 Prints µs per sample for both and their ratio (the cost of pairing, pending queue and pose
-selection on top of the kernel). Input: a PyShoe VICON walk when ../shared is present, else a
+selection on top of the kernel). Then a take-up's replay: TAKE_UP_MESSAGES one-sample messages
+of one device given one by one (DeviceNavigation.run each, as navigation once replayed them)
+against one filter-bank step with the messages' ends (as it replays them now), with whether the
+two gave the same poses. Input: a PyShoe VICON walk when ../shared is present, else a
 synthetic rest/swing signal.
 """
 
@@ -59,6 +62,32 @@ def run_kernel(t, acc, gyr) -> float:
     return (time.process_time() - start) / len(t) * 1e6
 
 
+TAKE_UP_MESSAGES = 400
+
+
+def run_replay(t, acc, gyr, joined: bool) -> tuple[float, np.ndarray]:
+    """CPU µs per sample of replaying one-sample messages (after an aligned start of the walk),
+    and the poses they gave."""
+    device = DeviceNavigation.alone("d", NavParams(mag=False), 100.0, 2.0)
+    device.run(t[:800], acc[:800], gyr[:800], np.arange(800, dtype=np.int64), poses=False)
+    part = slice(800, 800 + TAKE_UP_MESSAGES)
+    tr, ar, gr = t[part], acc[part], gyr[part]
+    counter = np.arange(800, 800 + len(tr), dtype=np.int64)
+    rows = []
+    start = time.process_time()
+    if joined:
+        slots = np.full(len(tr), device.slot, dtype=np.int64)
+        poses, _, _ = device.bank.step(slots, tr, ar, gr, counter, ends=np.ones(len(tr), bool))
+        rows.append(poses)
+    else:
+        for k in range(len(tr)):
+            poses, _ = device.run(tr[k : k + 1], ar[k : k + 1], gr[k : k + 1], counter[k : k + 1])
+            rows.append(poses)
+    cost = (time.process_time() - start) / len(tr) * 1e6
+    device.release()
+    return cost, np.concatenate(rows)
+
+
 def main() -> int:
     t, acc, gyr, source = load_walk(SAMPLES)
     run_kernel(t[:500], acc[:500], gyr[:500])
@@ -69,6 +98,16 @@ def main() -> int:
     print(f"  filter alone (push_rows per sample)      {kernel:8.2f} us/sample")
     print(f"  DeviceNavigation (pairing, poses)        {device:8.2f} us/sample")
     print(f"  ratio                                    {device / kernel:8.2f} x")
+    one_by_one = min(run_replay(t, acc, gyr, joined=False)[0] for _ in range(5))
+    joined = min(run_replay(t, acc, gyr, joined=True)[0] for _ in range(5))
+    same = np.array_equal(
+        run_replay(t, acc, gyr, joined=False)[1], run_replay(t, acc, gyr, joined=True)[1]
+    )
+    print(f"take-up replay, {TAKE_UP_MESSAGES} one-sample messages of one device, best of 5")
+    print(f"  one by one (DeviceNavigation.run each)   {one_by_one:8.2f} us/sample")
+    print(f"  one bank step with message ends          {joined:8.2f} us/sample")
+    print(f"  ratio                                    {one_by_one / joined:8.2f} x")
+    print(f"  same poses: {'yes' if same else 'NO'}")
     return 0
 
 

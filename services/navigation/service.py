@@ -1080,7 +1080,8 @@ class NavigationService:
     def _navigate_pending(self) -> None:
         """Navigate what waits: the rows of the flush's bulk decode of every device in one
         filter-bank step, a device's decoded blocks (the few not read in bulk, and those of a
-        device taken up) one by one."""
+        device taken up) in one step of their own (``_navigate_blocks``), or one by one while
+        fields held at its take-up wait for them."""
         pending, self._pending = self._pending, {}
         columns, self._columns = self._columns, None
         rows: list[int] = []
@@ -1095,13 +1096,45 @@ class NavigationService:
                 rows.extend(items)
                 slots.extend([navigation.slot] * len(items))
                 continue
-            for block in _blocks_of_items(columns, items):
+            blocks = _blocks_of_items(columns, items)
+            if (
+                len(blocks) > 1
+                and not navigation.holding
+                and self._navigate_blocks(navigation, blocks)
+            ):
+                continue
+            for block in blocks:
                 try:
                     self._navigate(dev, block.t_device, block.acc, block.gyr, block.counter)
                 except (messages.PayloadError, ValueError) as exc:
                     self.service.reject(keys.imu(self.service.namespace, dev), exc)
         if rows:
             self._step_rows(columns, rows, np.array(slots, dtype=np.int64))
+
+    def _navigate_blocks(
+        self, navigation: DeviceNavigation, blocks: list[messages.ImuBlock]
+    ) -> bool:
+        """One device's messages ``blocks`` (in order) in one filter-bank step, a pose due only
+        after a message's last sample: what giving them one by one gives (FilterBank.step
+        ``ends``), in one compiled call instead of one per message (a device taken up under
+        load brings hundreds). False, with nothing run, when their columns do not join."""
+        try:
+            t = np.concatenate([block.t_device for block in blocks]).astype(np.float64)
+            acc = np.ascontiguousarray(np.concatenate([block.acc for block in blocks]), float)
+            gyr = np.ascontiguousarray(np.concatenate([block.gyr for block in blocks]), float)
+            counter = np.concatenate([block.counter for block in blocks]).astype(np.int64)
+        except (TypeError, ValueError):
+            return False
+        if acc.shape != (len(t), 3) or gyr.shape != (len(t), 3) or len(counter) != len(t):
+            return False
+        ends = np.zeros(len(t), dtype=np.bool_)
+        ends[np.cumsum([len(block) for block in blocks]) - 1] = True
+        poses, pose_slots, restarts = self.bank.step(
+            np.full(len(t), navigation.slot, dtype=np.int64), t, acc, gyr, counter, ends=ends
+        )
+        self.service.count("imu_samples", len(t))
+        self._published(poses, pose_slots, restarts)
+        return True
 
     def _step_rows(
         self, columns: bulk_decode.Columns, rows: list[int] | None, slots: np.ndarray
