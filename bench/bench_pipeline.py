@@ -579,7 +579,7 @@ def run_config(
     result["walk_ended_in_window"] = bool(np.nanmax(sent) < window_end)
     result["samples_per_imu_message"] = window_samples / max(imu_msgs, 1)
     result["budget"] = bus_budget(
-        n, k, rate, block,
+        n, rate, block,
         publisher_us=1e6 * result["cpu"]["publisher"] * seconds / max(imu_msgs + mag_msgs, 1),
         receiver_us=1e6 * floor_cpu / max(floor_rate, 1e-9),
     )  # fmt: skip
@@ -655,6 +655,7 @@ def run_config(
             name: sum(s.counters.get(name, 0) for s in navs)
             for name in ("dropped_while_taking_up", "dropped_before_ready")
         },
+        calibration_unmatched=cal.counters.get("unmatched", 0) if cal else 0,
         folder=folder,
     )
     if killed:
@@ -728,17 +729,16 @@ def failover_figures(
     }
 
 
-def bus_budget(
-    n: int, k: int, rate: float, block: int, publisher_us: float, receiver_us: float
-) -> dict:
+def bus_budget(n: int, rate: float, block: int, publisher_us: float, receiver_us: float) -> dict:
     """What the bus alone takes at the full rate (n devices' imu at ``rate`` Hz in blocks of
     ``block``, mag/raw at a quarter of it): the publisher's puts at ``publisher_us`` CPU µs
-    per message (measured in the run) and k receivers that each take every imu message at
-    ``receiver_us`` (the floor); what is left of the machine for the services' own work, in
-    all and per imu sample. Cores, not %."""
+    per message (measured in the run) and the taking of every imu message off the bus once at
+    ``receiver_us`` (the floor), since each navigation instance subscribes only to the devices
+    it owns; what is left of the machine for the services' own work, in all and per imu
+    sample. Cores, not %."""
     imu_rate, mag_rate = n * rate / block, n * rate / 4
     publisher = publisher_us * 1e-6 * (imu_rate + mag_rate)
-    receivers = k * receiver_us * 1e-6 * imu_rate
+    receivers = receiver_us * 1e-6 * imu_rate
     left = (os.cpu_count() or 1) - publisher - receivers
     return {
         "publisher_us": publisher_us,
@@ -761,6 +761,9 @@ def print_result(r: dict) -> None:
     lost = " ".join(f"{k}={v}" for k, v in r["lost"].items())
     dropped = ", ".join(f"{k} {v}" for k, v in r["navigation_dropped"].items() if v)
     lost += f" (navigation counted: {dropped})" if dropped else ""
+    unmatched = r.get("calibration_unmatched", 0)
+    if unmatched:
+        lost += f" (calibration put {unmatched} corrected fields with no subscriber)"
     posed = (
         f"every device posed {r['take_up_s']:.1f} s after the first put"
         if r["all_posed"]
@@ -795,8 +798,9 @@ def print_result(r: dict) -> None:
     print(f"          calibration {100 * cal / r['n']:.2f}% of a core per device (correcting)")
     b = r["budget"]
     print(f"          the bus alone at the full rate: the publisher {100 * b['publisher']:.0f}% "
-          f"({b['publisher_us']:.1f} us per message) + {r['k']} receiver(s) of every imu message "
-          f"{100 * b['receivers']:.0f}% ({b['receiver_us']:.1f} us each); left of the machine for "
+          f"({b['publisher_us']:.1f} us per message) + every imu message taken off once (the "
+          f"{r['k']} instance(s) split the devices) {100 * b['receivers']:.0f}% "
+          f"({b['receiver_us']:.1f} us each); left of the machine for "
           f"the services' own work {100 * b['left']:.0f}% = {b['left_us_per_sample']:.1f} us CPU "
           "per imu sample")  # fmt: skip
 
