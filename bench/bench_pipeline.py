@@ -621,6 +621,12 @@ def run_config(
         for name in ("mag_samples", "mag_kept_for_take_up", "mag_not_navigated", "mag_not_owned")
     )
     cal = final.get("calibration")
+    unmatched = cal.counters.get("unmatched", 0) if cal else 0
+    # a field put with no subscriber (before navigation followed its device, or between two
+    # owners) is taken by no one live; a take-up may fetch it from calibration's backfill.
+    # The fields fetched can also hold some the previous owner took live, so at most the
+    # unmatched count as recovered.
+    recovered = min(unmatched, sum(s.counters.get("mag_backfilled", 0) for s in navs))
     rec = final.get("recorder")
     lost = {
         "navigation": imu_sent - navigated,
@@ -631,7 +637,7 @@ def run_config(
             else 0
         ),
         **(
-            {"mag/corrected": cal.counters.get("corrected_samples", 0) - fields_taken}
+            {"mag/corrected": cal.counters.get("corrected_samples", 0) - fields_taken - recovered}
             if cal
             else {}
         ),
@@ -655,7 +661,8 @@ def run_config(
             name: sum(s.counters.get(name, 0) for s in navs)
             for name in ("dropped_while_taking_up", "dropped_before_ready")
         },
-        calibration_unmatched=cal.counters.get("unmatched", 0) if cal else 0,
+        calibration_unmatched=unmatched,
+        fields_recovered=recovered,
         folder=folder,
     )
     if killed:
@@ -763,7 +770,10 @@ def print_result(r: dict) -> None:
     lost += f" (navigation counted: {dropped})" if dropped else ""
     unmatched = r.get("calibration_unmatched", 0)
     if unmatched:
-        lost += f" (calibration put {unmatched} corrected fields with no subscriber)"
+        lost += (
+            f" (calibration put {unmatched} corrected fields with no subscriber, "
+            f"{r['fields_recovered']} of them fetched by navigation from its backfill)"
+        )
     posed = (
         f"every device posed {r['take_up_s']:.1f} s after the first put"
         if r["all_posed"]

@@ -158,8 +158,9 @@ def navigation_counters(session: zenoh.Session) -> dict[str, int] | None:
 def test_devices_are_followed_by_their_presence_and_navigated_from_their_first_sample(tmp_path):
     """Navigation subscribes to a device once its presence token shows, so the first samples
     of a device that starts at once are put before that subscription reaches the source; they
-    come from the source's backfill, and every sample sent is navigated. A device whose source
-    declares no presence is not followed at all."""
+    come from the source's backfill, and every sample sent is navigated; so do the first
+    corrected fields, from their own source's backfill, and every field sent reaches the
+    filters once. A device whose source declares no presence is not followed at all."""
     from services.acquisition.emulator.fleet import FleetWalk, publish_fleet
 
     fleet = FleetWalk(2, 3.0, 400.0)
@@ -173,15 +174,24 @@ def test_devices_are_followed_by_their_presence_and_navigated_from_their_first_s
                 unseen.put(messages.encode(imu_block(t[i : i + 1], acc[i : i + 1],
                                                      gyr[i : i + 1], i, "unseen")))  # fmt: skip
             expected = int(np.sum(np.isfinite(sent)))
+            fields = int(np.sum(np.isfinite(sent[:, :: fleet.mag_every])))
+            taken = ("mag_samples", "mag_kept_for_take_up", "mag_backfilled")
 
             def settled():
                 counters = navigation_counters(session) or {}
-                return counters if counters.get("imu_samples") == expected else None
+                in_filters = sum(counters.get(name, 0) for name in taken)
+                return (
+                    counters
+                    if counters.get("imu_samples") == expected and in_filters == fields
+                    else None
+                )
 
             counters = wait_until(settled, 30)
-            assert counters, (navigation_counters(session), expected)
+            assert counters, (navigation_counters(session), expected, fields)
         assert nav.poll() is None, "navigation died"
     assert counters["backfilled_samples"] >= 1  # at least the first of each device
+    assert counters["mag_backfilled"] >= 1
+    assert counters.get("mag_not_navigated", 0) == 0
     assert counters["devices"] == 2
     log = (tmp_path / "nav.log").read_text()
     assert "unseen" not in log
@@ -581,3 +591,35 @@ def test_a_device_taken_up_slowly_keeps_every_sample_that_came_after_its_backfil
     assert standby.kept_fields()[0].tolist() == list(range(3, STANDBY_MAX_SAMPLES + 3))
     standby.gained(70.0, None)
     assert standby.keep([block(5000)], now=80.0) == 0 and len(standby.live_blocks()) == 1
+
+
+def test_fields_fetched_at_a_take_up_join_those_kept_live_once_each(router_endpoint):
+    """The corrected fields a device taken up starts with: those kept live, and of those
+    fetched from calibration's backfill only the ones that did not come live and are not before
+    the first sample run here; each counter once. A fetched payload that does not decode is
+    rejected on the backfill key, the others still used."""
+    from services.navigation.service import Standby
+
+    def field_payload(counters) -> bytes:
+        c = np.asarray(counters)
+        return messages.encode(messages.MagBlock(
+            device="foot1", t_device=c / 400.0, counter=c, t_host=c / 400.0,
+            magnetic_field=np.column_stack([c, c, c]).astype(float), unit="uT",
+            calibration_version=1))  # fmt: skip
+
+    standby = Standby()
+    standby.keep_fields(np.array([40, 44]), np.array([[40.0] * 3, [44.0] * 3]), now=0.0)
+    standby.field_backfill = [
+        field_payload([0, 4, 8]),
+        field_payload([12, 16]),
+        b"\xc1 not a field",
+        field_payload([16, 20, 40]),
+    ]
+    with ready_navigation(router_endpoint, instance="here") as service:
+        counter, values = service._fields_for_take_up("foot1", standby, first_counter=5)
+        counters = service.service.counters()
+    order = np.argsort(counter)
+    assert counter[order].tolist() == [8, 12, 16, 20, 40, 44]
+    np.testing.assert_array_equal(values[order][:, 0], [8.0, 12.0, 16.0, 20.0, 40.0, 44.0])
+    assert counters["mag_backfilled"] == 4
+    assert counters["rejected"] == 1

@@ -323,14 +323,14 @@ def _blocks_of_items(
 
 
 def _imu_blocks(
-    payloads: list[bytes], limits: Limits
-) -> tuple[list[messages.ImuBlock], list[Exception]]:
-    """The imu blocks of ``payloads`` that decode and keep the limits, and why the others
-    did not."""
+    payloads: list[bytes], limits: Limits, kind: str = "imu"
+) -> tuple[list[Any], list[Exception]]:
+    """The blocks of ``kind`` (imu unless told) in ``payloads`` that decode and keep the
+    limits, and why the others did not."""
     blocks, refused = [], []
     for payload in payloads:
         try:
-            block = messages.decode(payload, "imu")
+            block = messages.decode(payload, kind)
             check_message(block, limits)
         except (messages.PayloadError, ValueError) as exc:
             refused.append(exc)
@@ -338,6 +338,11 @@ def _imu_blocks(
         if len(block):
             blocks.append(block)
     return blocks, refused
+
+
+def _backfill_selector(key: str, first: int, last: int) -> str:
+    """The query of ``key``'s backfill for counters ``first`` to ``last``."""
+    return f"{backfill.backfill_key(key)}?{backfill.range_parameters(first, last)}"
 
 
 def _forget_before(kept: deque, cutoff: float, samples: int) -> int:
@@ -379,7 +384,8 @@ class Standby:
     """A device this instance is taking up: its imu blocks and corrected fields that came live
     since (until its backfill is asked the last HANDOVER_BUFFER_S of them, host clock; after,
     all, up to STANDBY_MAX_SAMPLES), when it was given this instance and by whom, and the
-    payloads fetched from the source's backfill (None until the fetch is done)."""
+    payloads fetched from the source's backfill (None until the fetch is done), with the
+    corrected fields fetched from calibration's backfill for the same counters."""
 
     def __init__(self) -> None:
         self.blocks: deque[tuple[float, messages.ImuBlock]] = deque()
@@ -389,6 +395,7 @@ class Standby:
         self.asked_at: float | None = None
         self.asked: tuple[int, int] | None = None
         self.backfill: list[bytes] | None = None
+        self.field_backfill: list[bytes] = []
         self._samples = 0
         self._field_samples = 0
 
@@ -442,6 +449,7 @@ class Standby:
         self.previous_owner = previous_owner
         self.asked_at = None
         self.backfill = None
+        self.field_backfill = []
 
 
 class NavigationService:
@@ -618,23 +626,29 @@ class NavigationService:
         state = self.states.get(dev)
         if state is not None:
             navigation.restore(state)
-        if standby is not None:
-            navigation.hold_fields(*standby.kept_fields())
         fetched, refused = _imu_blocks(
             (standby.backfill or []) if standby else [], self.service.limits
         )
         for exc in refused:
             self.service.reject(backfill.backfill_key(keys.imu(ns, dev)), exc)
         after = state.t_device if state is not None else -np.inf
-        backfilled = 0
         until = float(live[0].t_device[0]) if live else math.inf
+        runs = []
         for block in _in_time_order(fetched):
             kept = _between(block, after, until)
             if kept is not None:
-                navigation.add_imu(kept, poses=False)
+                runs.append(kept)
                 after = float(kept.t_device[-1])
-                backfilled += len(kept)
         live = [b for b in (_between(block, after) for block in live) if b is not None]
+        first = runs[0] if runs else live[0] if live else None
+        if standby is not None:
+            navigation.hold_fields(
+                *self._fields_for_take_up(dev, standby, first.counter[0] if first else None)
+            )
+        backfilled = 0
+        for kept in runs:
+            navigation.add_imu(kept, poses=False)
+            backfilled += len(kept)
         self.service.count("imu_samples", backfilled)
         if state is not None:
             self.service.count("handovers")
@@ -652,6 +666,33 @@ class NavigationService:
             int(live[0].counter[0]) if live else None,
         )
         return live
+
+    def _fields_for_take_up(
+        self, dev: str, standby: Standby, first_counter: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The corrected fields a device taken up starts with: those kept live while it was
+        taken up, and those fetched from calibration's backfill that did not come live (put
+        before this instance's subscription reached calibration), from the counter of the first
+        sample this instance runs (``first_counter``; all when None), each counter once;
+        counted as ``mag_backfilled``. Counters (m,), fields (m, 3)."""
+        counter, values = standby.kept_fields()
+        key = keys.mag_corrected(self.service.namespace, dev)
+        blocks, refused = _imu_blocks(standby.field_backfill, self.service.limits, "mag")
+        for exc in refused:
+            self.service.reject(backfill.backfill_key(key), exc)
+        if not blocks:
+            return counter, values
+        fetched = np.concatenate([block.counter for block in blocks]).astype(np.int64)
+        fields = np.concatenate([block.magnetic_field for block in blocks]).astype(np.float64)
+        wanted = ~np.isin(fetched, counter)
+        if first_counter is not None:
+            wanted &= fetched >= first_counter
+        fetched, once = np.unique(fetched[wanted], return_index=True)
+        self.service.count("mag_backfilled", len(fetched))
+        return (
+            np.concatenate([counter, fetched]),
+            np.concatenate([values, fields[wanted][once]]),
+        )
 
     def _backfill_range(self, dev: str, standby: Standby) -> tuple[int, int] | None | bool:
         """The counters to fetch before the first live sample of ``dev``: from the device time
@@ -677,7 +718,9 @@ class NavigationService:
 
     def _ask_backfill(self, dev: str, standby: Standby) -> None:
         """Fetch what ``_backfill_range`` says on a thread of its own; the payloads land in
-        ``standby.backfill`` (an empty list when nothing is fetched or the source has none)."""
+        ``standby.backfill`` (an empty list when nothing is fetched or the source has none),
+        and the corrected fields from the same counter up to the last live sample kept in
+        ``standby.field_backfill`` (asked at the same time, before ``backfill`` is set)."""
         wanted = self._backfill_range(dev, standby)
         if wanted is False:
             if standby.blocks and time.monotonic() - standby.blocks[0][0] < TAKEOVER_WAIT_S:
@@ -688,27 +731,52 @@ class NavigationService:
         if wanted is None or self.service.session is None:
             standby.backfill = []
             return
-        key = keys.imu(self.service.namespace, dev)
-        selector = f"{backfill.backfill_key(key)}?{backfill.range_parameters(*wanted)}"
+        ns = self.service.namespace
+        last_live = max(int(block.counter[-1]) for block in standby.live_blocks())
+        imu = _backfill_selector(keys.imu(ns, dev), *wanted)
+        fields = _backfill_selector(keys.mag_corrected(ns, dev), wanted[0], last_live)
         session = self.service.session
 
         def fetch() -> None:
-            payloads: list[bytes] = []
+            fetched = self._fetch_backfill(session, (fields, imu), dev)
+            standby.field_backfill = fetched[0]
+            standby.backfill = fetched[1]
+
+        threading.Thread(target=fetch, name=f"backfill:{dev}", daemon=True).start()
+
+    def _fetch_backfill(
+        self, session: zenoh.Session, selectors: tuple[str, ...], dev: str
+    ) -> list[list[bytes]]:
+        """The payloads each backfill query returns (those of every source that answers), the
+        queries all sent before any reply is read; a refused reply counted as
+        ``backfill_refused``, a failed query logged and its payloads so far kept."""
+        asked = []
+        for selector in selectors:
             try:
-                for reply in session.get(
+                replies = session.get(
                     selector,
                     timeout=BACKFILL_TIMEOUT_S,
                     consolidation=zenoh.ConsolidationMode.NONE,
-                ):
+                )
+            except Exception as exc:
+                self.service.log.warning("backfill_failed device=%s selector=%s error=%r",
+                                         dev, selector, exc)  # fmt: skip
+                replies = ()
+            asked.append((selector, replies))
+        fetched: list[list[bytes]] = []
+        for selector, replies in asked:
+            payloads: list[bytes] = []
+            try:
+                for reply in replies:
                     if reply.ok is not None:
                         payloads.append(bus.sample_bytes(reply.ok))
                     else:
                         self.service.count("backfill_refused")
             except Exception as exc:
-                self.service.log.warning("backfill_failed device=%s error=%r", dev, exc)
-            standby.backfill = payloads
-
-        threading.Thread(target=fetch, name=f"backfill:{dev}", daemon=True).start()
+                self.service.log.warning("backfill_failed device=%s selector=%s error=%r",
+                                         dev, selector, exc)  # fmt: skip
+            fetched.append(payloads)
+        return fetched
 
     def _give(self, dev: str) -> None:
         """Stop navigating ``dev`` (another instance owns it now), sending its final state,
@@ -1047,13 +1115,14 @@ class NavigationService:
     def _keep_for_take_up(
         self,
         standby: Standby,
-        columns: bulk_decode.Columns,
+        columns: bulk_decode.Columns | None,
         result: range | messages.MagBlock,
         now: float,
     ) -> None:
         """Keep the fields of one payload (rows of the bulk read, or a decoded block) of a
         device being taken up, for its filter once it is (``_take``)."""
         if type(result) is range:
+            assert columns is not None
             index = np.arange(result.start, result.stop, dtype=np.int64)
             counter = columns.column("counter")[index]
             values = columns.contiguous("magnetic_field")[index]
@@ -1221,10 +1290,16 @@ class NavigationService:
                 self.service.reject(key, exc)
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
-        """Hand the corrected samples to their device's filter."""
-        entry = self.devices.find(self._device_name(key))
+        """Hand the corrected samples to their device's filter, or keep them for it while the
+        device is being taken up (samples kept before the kernel was ready come this way)."""
+        dev = self._device_name(key)
+        entry = self.devices.find(dev)
         if entry is None:
-            self.service.count("mag_not_navigated", len(block))
+            standby = self.standby.find(dev)
+            if standby is not None:
+                self._keep_for_take_up(standby, None, block, time.monotonic())
+            else:
+                self.service.count("mag_not_navigated", len(block))
             return
         entry[0].add_mag(block)
         self.service.count("mag_samples", len(block))

@@ -130,9 +130,14 @@ def publish_fleet(
     ]
     sent = np.full((fleet.devices, count), np.nan)
     starts = np.full(count, -1, dtype=np.int64)
+    mag_put = np.full(fleet.devices, -1, dtype=np.int64)
     backfill_queryable = session.declare_queryable(
         backfill.backfill_key(keys.all_devices(namespace, "imu")),
         lambda query: _answer_backfill(query, fleet, namespace, sent, starts),
+    )
+    mag_backfill_queryable = session.declare_queryable(
+        backfill.backfill_key(keys.all_devices(namespace, mag_stream)),
+        lambda query: _answer_mag_backfill(query, fleet, namespace, sent, mag_put, corrected_mag),
     )
     presence = [declare_presence(session, key) for key in imu_keys]
     period = 1.0 / fleet.rate_hz
@@ -156,11 +161,51 @@ def publish_fleet(
                 sent[device, first : last + 1] = now
                 for index in range(first + (-first) % fleet.mag_every, last + 1, fleet.mag_every):
                     mag_pubs[device].put(fleet.mag_payload(device, index, now, corrected_mag))
+                    mag_put[device] = index
             first = last + 1
     finally:
-        for entity in [*presence, backfill_queryable, *imu_pubs, *mag_pubs]:
+        for entity in [*presence, backfill_queryable, mag_backfill_queryable, *imu_pubs,
+                       *mag_pubs]:  # fmt: skip
             entity.undeclare()
     return sent
+
+
+def _fleet_device(query, fleet: FleetWalk, namespace: str) -> int | None:
+    """The fleet index of the device whose backfill ``query`` asks for; None, with an error
+    reply, for a device not in the fleet."""
+    stream_key = backfill.stream_of_backfill(str(query.key_expr)) or ""
+    parsed = keys.parse_device_key(namespace, stream_key)
+    if parsed is None or parsed[0] not in fleet.names:
+        query.reply_err(f"no such device in the fleet: {stream_key}".encode())
+        return None
+    return fleet.names.index(parsed[0])
+
+
+def _answer_mag_backfill(
+    query,
+    fleet: FleetWalk,
+    namespace: str,
+    sent: np.ndarray,
+    mag_put: np.ndarray,
+    corrected: bool,
+) -> None:
+    """Answer a magnetometer stream's ``{key}/backfill?from=A;to=B`` with its one-sample
+    payloads already put (``mag_put``: the last sample index put per device) whose counters
+    meet [A, B], each as it was sent; an error reply for a bad range or a device not in the
+    fleet."""
+    from common.bus import reply_backfill
+
+    with query:
+        device = _fleet_device(query, fleet, namespace)
+        if device is None:
+            return
+
+        def between(first: int, last: int) -> Iterator[bytes]:
+            first, last = max(first, 0), min(last, int(mag_put[device]))
+            for index in range(first + (-first) % fleet.mag_every, last + 1, fleet.mag_every):
+                yield fleet.mag_payload(device, index, float(sent[device, index]), corrected)
+
+        reply_backfill(query, between)
 
 
 def _answer_backfill(
@@ -173,12 +218,9 @@ def _answer_backfill(
     from common.bus import reply_backfill
 
     with query:
-        stream_key = backfill.stream_of_backfill(str(query.key_expr)) or ""
-        parsed = keys.parse_device_key(namespace, stream_key)
-        if parsed is None or parsed[0] not in fleet.names:
-            query.reply_err(f"no such device in the fleet: {stream_key}".encode())
+        device = _fleet_device(query, fleet, namespace)
+        if device is None:
             return
-        device = fleet.names.index(parsed[0])
         times = sent[device]
 
         def between(first: int, last: int) -> Iterator[bytes]:
