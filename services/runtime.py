@@ -650,9 +650,12 @@ class Publisher:
         self.service.log.info("matching key=%s subscribers=%s", self.key, status.matching)
 
     def put(self, message: messages.Message | bytes, counter: int | None = None) -> None:
-        """Encode (unless bytes), keep in the ring (counted streams: the message's counters,
-        or for the payload of one sample its ``counter``), publish."""
+        """Encode (unless bytes), publish, then keep in the ring (counted streams: the
+        message's counters, or for the payload of one sample its ``counter``). In that order a
+        backfill reply holds only payloads already put live, so a subscriber that asks after
+        subscribing has each live payload on its way before the reply that repeats it."""
         payload = message if isinstance(message, bytes) else messages.encode(message)
+        self.zenoh_publisher.put(payload)
         if self.ring is not None:
             if counter is not None:
                 self.ring.add_span(counter, counter, 1, payload)
@@ -660,7 +663,6 @@ class Publisher:
                 counters = getattr(message, "counter", None)
                 if counters is not None:
                     self.ring.add(counters, payload)
-        self.zenoh_publisher.put(payload)
         self.service.count("published")
         if self.matching:
             if self._unmatched_run:
