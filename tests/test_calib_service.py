@@ -423,6 +423,15 @@ def test_two_instances_share_the_devices_and_a_session_survives_its_instance(
             run_calib(router_endpoint, "start", "--dev", target, "--field-ut", "50").returncode == 0
         )
         before = collect(router_endpoint, 1500, target)["samples"]
+
+        def saved(reader: CalibrationStore) -> bool:
+            """Whether cal-a wrote some of the session's samples to the store (about once a
+            second): what a SIGKILL leaves to resume from."""
+            stored = reader.session(target)
+            return stored is not None and any(kind == "mag" for kind, *_ in stored.blocks)
+
+        with CalibrationStore(store) as reader:
+            assert wait_until(lambda: saved(reader), 10, 0.05)
         os.killpg(services["cal-a"].pid, signal.SIGKILL)
         killed = time.monotonic()
         services["cal-a"].wait(timeout=10)
