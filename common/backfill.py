@@ -44,6 +44,11 @@ def range_parameters(first: int, last: int) -> str:
     return f"from={int(first)};to={int(last)}"
 
 
+def selector(stream_key: str, first: int, last: int) -> str:
+    """The query of ``stream_key``'s backfill for counters ``first`` to ``last`` inclusive."""
+    return f"{backfill_key(stream_key)}?{range_parameters(first, last)}"
+
+
 def parse_range(parameters: Mapping[str, str]) -> tuple[int, int]:
     """``(from, to)`` of a backfill query; ValueError naming what is missing or wrong."""
     try:

@@ -322,11 +322,11 @@ def _blocks_of_items(
     return out
 
 
-def _imu_blocks(
-    payloads: list[bytes], limits: Limits, kind: str = "imu"
+def _decoded_blocks(
+    payloads: list[bytes], kind: str, limits: Limits
 ) -> tuple[list[Any], list[Exception]]:
-    """The blocks of ``kind`` (imu unless told) in ``payloads`` that decode and keep the
-    limits, and why the others did not."""
+    """The blocks of ``kind`` in ``payloads`` that decode and keep the limits, and why the
+    others did not."""
     blocks, refused = [], []
     for payload in payloads:
         try:
@@ -338,11 +338,6 @@ def _imu_blocks(
         if len(block):
             blocks.append(block)
     return blocks, refused
-
-
-def _backfill_selector(key: str, first: int, last: int) -> str:
-    """The query of ``key``'s backfill for counters ``first`` to ``last``."""
-    return f"{backfill.backfill_key(key)}?{backfill.range_parameters(first, last)}"
 
 
 def _forget_before(kept: deque, cutoff: float, samples: int) -> int:
@@ -626,8 +621,8 @@ class NavigationService:
         state = self.states.get(dev)
         if state is not None:
             navigation.restore(state)
-        fetched, refused = _imu_blocks(
-            (standby.backfill or []) if standby else [], self.service.limits
+        fetched, refused = _decoded_blocks(
+            (standby.backfill or []) if standby else [], "imu", self.service.limits
         )
         for exc in refused:
             self.service.reject(backfill.backfill_key(keys.imu(ns, dev)), exc)
@@ -677,7 +672,7 @@ class NavigationService:
         counted as ``mag_backfilled``. Counters (m,), fields (m, 3)."""
         counter, values = standby.kept_fields()
         key = keys.mag_corrected(self.service.namespace, dev)
-        blocks, refused = _imu_blocks(standby.field_backfill, self.service.limits, "mag")
+        blocks, refused = _decoded_blocks(standby.field_backfill, "mag", self.service.limits)
         for exc in refused:
             self.service.reject(backfill.backfill_key(key), exc)
         if not blocks:
@@ -733,8 +728,8 @@ class NavigationService:
             return
         ns = self.service.namespace
         last_live = max(int(block.counter[-1]) for block in standby.live_blocks())
-        imu = _backfill_selector(keys.imu(ns, dev), *wanted)
-        fields = _backfill_selector(keys.mag_corrected(ns, dev), wanted[0], last_live)
+        imu = backfill.selector(keys.imu(ns, dev), *wanted)
+        fields = backfill.selector(keys.mag_corrected(ns, dev), wanted[0], last_live)
         session = self.service.session
 
         def fetch() -> None:
@@ -919,7 +914,7 @@ class NavigationService:
         self.devices.admit(dev)
         now = time.monotonic()
         standby, _ = self.standby.get(dev, Standby)
-        blocks, refused = _imu_blocks(payloads, self.service.limits)
+        blocks, refused = _decoded_blocks(payloads, "imu", self.service.limits)
         for exc in refused:
             self.service.reject(keys.imu(self.service.namespace, dev), exc)
         dropped = standby.keep(blocks, now)

@@ -473,9 +473,10 @@ class Recorder:
         session = self.service.session
         if session is None:
             return 0
-        selector = f"{backfill.backfill_key(key)}?{backfill.range_parameters(first, last)}"
         replies = session.get(
-            selector, timeout=BACKFILL_TIMEOUT_S, consolidation=zenoh.ConsolidationMode.NONE
+            backfill.selector(key, first, last),
+            timeout=BACKFILL_TIMEOUT_S,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
         recovered = 0
         for reply in replies:
