@@ -54,6 +54,7 @@ from services.calibration.store import CalibrationStore  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 P99_LIMIT_MS = 10.0
+SUBSCRIBER_LABEL = "pose subscriber (this bench)"
 BEHIND_LIMIT_S = 0.05
 WARMUP_S = 2.0
 TAKE_UP_S = 5.0
@@ -529,7 +530,11 @@ def run_config(
             result["take_up_s"] = time.monotonic() - first_put
             result["all_posed"] = len(posed) >= n
             time.sleep(WARMUP_S)
-            pids = {**{label: p.pid for label, p in procs.items()}, "publisher": publisher.pid}
+            pids = {
+                **{label: p.pid for label, p in procs.items()},
+                "publisher": publisher.pid,
+                SUBSCRIBER_LABEL: os.getpid(),
+            }
             before = {label: cpu_s(pid) for label, pid in pids.items()}
             threads_before = {label: thread_group_cpu_s(pid) for label, pid in procs_pids(procs)}
             window_start = time.time()
@@ -599,6 +604,7 @@ def run_config(
     mag_sent = int(np.sum(np.isfinite(sent[:, ::4])))
     slot = {name: i for i, name in enumerate(device_names(n))}
     latencies = []
+    put_latencies = []
     for arrived, payload in arrivals:
         if not window_start <= arrived <= window_end:
             continue
@@ -606,7 +612,9 @@ def run_config(
         i = int(round(float(pose.t_device[-1]) * rate))
         if 0 <= i < sent.shape[1]:
             latencies.append(arrived - sent[slot[pose.device], i])
+            put_latencies.append(float(pose.t_host[-1]) - sent[slot[pose.device], i])
     latencies = np.array(latencies) * 1e3
+    put_latencies = np.array(put_latencies) * 1e3
     navs = [s for label, s in final.items() if label.startswith("navigation")]
 
     def devices_total(counter: str) -> int:
@@ -647,6 +655,9 @@ def run_config(
     result.update(
         latency_ms=(np.percentile(latencies, 50), np.percentile(latencies, 99))
         if len(latencies)
+        else (np.nan, np.nan),
+        put_latency_ms=(np.percentile(put_latencies, 50), np.percentile(put_latencies, 99))
+        if len(put_latencies)
         else (np.nan, np.nan),
         poses=len(latencies),
         lost=lost,
@@ -782,6 +793,9 @@ def print_result(r: dict) -> None:
     print(f"N={r['n']:>3} K={r['k']}  pose latency p50 {p50:6.2f} ms  p99 {p99:7.2f} ms  "
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{verdict(r)}")  # fmt: skip
+    put50, put99 = r["put_latency_ms"]
+    print(f"          of which until navigation put the pose (its t_host stamp) p50 {put50:.2f} ms  "
+          f"p99 {put99:.2f} ms; the rest is the bus and this subscriber's own process")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
           f"({r['mag_late']} after their imu sample; {r['mag_dropped']} dropped: late for a "
