@@ -794,8 +794,9 @@ def print_result(r: dict) -> None:
           f"poses {r['poses']:>6}  publisher behind {r['behind_s'] * 1e3:8.1f} ms  "
           f"{verdict(r)}")  # fmt: skip
     put50, put99 = r["put_latency_ms"]
-    print(f"          of which until navigation put the pose (its t_host stamp) p50 {put50:.2f} ms  "
-          f"p99 {put99:.2f} ms; the rest is the bus and this subscriber's own process")  # fmt: skip
+    print(f"          of which until navigation put the pose (its t_host stamp) p50 "
+          f"{put50:.2f} ms  p99 {put99:.2f} ms; the rest is the bus and this subscriber's "
+          f"own process")  # fmt: skip
     print(f"          lost: {lost} (counts settled {r['settle_s']:.1f} s after the publisher); "
           f"mag samples paired {r['mag_paired']} of {r['imu_sent'] // 4} sent "
           f"({r['mag_late']} after their imu sample; {r['mag_dropped']} dropped: late for a "

@@ -465,6 +465,21 @@ class Columns:
         at, length = int(self.ints[row, slot]), int(self.ints[row, slot + 1])
         return self.buffer[at : at + length].decode("ascii")
 
+    def texts(self, name: str) -> list[str]:
+        """A string field that is not a column, per row: ``value(name, row)`` of every row in
+        one pass (a row not accepted gives an empty string)."""
+        key = self._key(name)
+        if key[KEY_ROLE] != ROLE_STRING:
+            raise KeyError(f"{name!r} is not a string field of {self.kind!r}")
+        slot = int(key[KEY_SLOT])
+        buffer = self.buffer
+        spans = self.ints[:, slot : slot + 2].tolist()
+        read = self.flags[:, 0].tolist()
+        return [
+            buffer[at : at + length].decode("ascii") if ok else ""
+            for (at, length), ok in zip(spans, read, strict=True)
+        ]
+
     def block(self, start: int, stop: int) -> messages.Message:
         """The accepted rows ``start``..``stop - 1`` as one block: columns joined, the other
         fields from the first. ValueError when an optional field is in some only."""

@@ -247,6 +247,21 @@ def test_one_payload_alone_reads_as_in_a_batch_and_all_accepted_says_so(name):
     assert none.all_accepted and len(none.accepted) == 0
 
 
+@pytest.mark.parametrize("name", sorted(REFUSED))
+def test_a_string_field_of_every_row_is_each_rows_value_and_empty_where_refused(name):
+    """``texts`` gives per row what ``value`` gives for an accepted one, an empty string for a
+    refused one (whose row holds nothing), and refuses a field that is not a string."""
+    good = packed(imu_sample(delta_q=[[1.0, 0.0, 0.0, 0.0]]))
+    other = msgpack.packb({**msgpack.unpackb(good), "device": "other"})
+    batch = bulk_decode.decode_columns([good, REFUSED[name], other], "imu")
+    assert batch.accepted.tolist() == [True, False, True]
+    texts = batch.texts("device")
+    assert texts == [batch.value("device", 0), "", "other"]
+    assert texts[0] == msgpack.unpackb(good)["device"] != "other"
+    with pytest.raises(KeyError):
+        batch.texts("counter")
+
+
 def block_payloads(capture: str, sizes: tuple[int, ...]) -> list[bytes]:
     """A real capture's imu samples as acquisition's ``--block`` sends them, in blocks of the
     sizes given in turn."""

@@ -588,6 +588,74 @@ def test_one_sample_corrected_payloads_are_the_fit_applied_and_backfilled(
     assert backfilled == received
 
 
+def test_lone_samples_follow_a_new_fit_a_session_and_a_renamed_device(tmp_path, router_endpoint):
+    """A key's lone samples, corrected without their lookups once the first has been, follow
+    what changes under them: a fit promoted meanwhile corrects the next sample (its version
+    on it), a session started meanwhile collects the next samples, and a payload naming
+    another device than before is packed under its own name."""
+    from common.calibration import Calibration
+    from common.calibration.field import given_field
+    from services.calibration.service import CalibrationService
+    from services.calibration.store import CalibrationStore
+
+    rng = np.random.default_rng(21)
+
+    def fit() -> Calibration:
+        return Calibration(
+            rng.normal(0, 0.2, 3), np.eye(3) * 48.0 + rng.normal(0, 1.0, (3, 3)),
+            given_field(50.0), "paper",
+        )  # fmt: skip
+
+    first, second = fit(), fit()
+    second.quality["magnitude_spread_percent"] = 0.5
+    store = tmp_path / "calibration.sqlite"
+    with CalibrationStore(store) as fits:
+        fits.add(DEV, first, "test")
+    raw = rng.normal(0, 1.0, (12, 3))
+    service = CalibrationService(str(store), bus.BusSettings(connect=(router_endpoint,)))
+    service.service.start()
+    received: list[messages.MagBlock] = []
+    key = keys.mag_raw("magstep", DEV)
+
+    def put(k: int, named: str = DEV) -> None:
+        block = messages.MagBlock(
+            device=named, t_device=np.array([k * 0.01]), counter=np.array([4 * k]),
+            t_host=np.array([1.7e9 + k]), magnetic_field=raw[k][None, :], unit="normalised",
+        )  # fmt: skip
+        service.on_mag_payload(key, messages.encode(block))
+        service.flush_mag()
+
+    try:
+        with zenoh.open(bus.make_config(connect=[router_endpoint])) as session:
+            session.declare_subscriber(
+                keys.mag_corrected("magstep", DEV),
+                lambda sample: received.append(messages.decode(bus.sample_bytes(sample), "mag")),
+            )
+            time.sleep(0.5)
+            for k in range(4):
+                put(k)
+            service.promote(DEV, second, "test")
+            for k in range(4, 7):
+                put(k)
+            service._session_start(DEV, {"action": "start"}, None)
+            for k in range(7, 10):
+                put(k)
+            collected = service.sessions[DEV].count
+            service._session_cancel(DEV, {}, None)
+            for k in range(10, 12):
+                put(k, named="other" if k == 11 else DEV)
+            assert wait_until(lambda: len(received) == 12, 10), len(received)
+    finally:
+        service.service.close()
+    assert [int(b.counter[0]) for b in received] == [4 * k for k in range(12)]
+    versions = [b.calibration_version for b in received]
+    assert versions == [1] * 4 + [2] * 8
+    expected = np.vstack([first.apply(raw[:4]), second.apply(raw[4:])])
+    np.testing.assert_allclose(np.vstack([b.magnetic_field for b in received]), expected)
+    assert collected == 3, "the samples that came during the session are in it"
+    assert [b.device for b in received[-2:]] == [DEV, "other"]
+
+
 def test_a_flush_mixing_lone_samples_backlogs_and_refusals_loses_nothing(tmp_path, router_endpoint):
     """One flush holding a lone sample of one device (packed straight from the bulk read), two
     of another (joined into one block), one the bulk reader leaves to the general path (an

@@ -189,7 +189,12 @@ class DeviceState:
     def encoder_for(self, device: str, unit: str, version: int) -> CorrectedEncoder:
         """The packer of this device's one-sample corrected payloads for fit ``version``."""
         encoder = self.encoder
-        if encoder is None or encoder.version != version or encoder.unit != unit:
+        if (
+            encoder is None
+            or encoder.version != version
+            or encoder.unit != unit
+            or encoder.device != device
+        ):
             encoder = self.encoder = CorrectedEncoder(device, unit, version)
         return encoder
 
@@ -212,6 +217,20 @@ class DeviceState:
             return self.raw_ring[: self.raw_kept].copy()
         start = self.raw_kept % RECENT_RAW
         return np.concatenate((self.raw_ring[start:], self.raw_ring[:start]))
+
+
+@dataclass(frozen=True, slots=True)
+class SteadyCorrection:
+    """How the lone samples of one mag/raw key were last corrected: the device, the name its
+    payloads give, its state with the encoder used, and the fit. Used again for the key's next
+    lone sample while ``CalibrationService._still_steady`` holds, without the checks and lookups
+    that found them."""
+
+    device: str
+    named: str
+    state: DeviceState
+    encoder: CorrectedEncoder
+    fit: StoredFit
 
 
 class CalibrationService:
@@ -247,6 +266,7 @@ class CalibrationService:
         self._store_checked = -float("inf")
         self._imu_subscriptions: dict[str, Any] = {}
         self._arrived_mag: list[tuple[str, bytes]] = []
+        self._steady: dict[str, SteadyCorrection] = {}
         self.instance = self.service.instance
         self.instances: set[str] = {self.instance}
         self._owners: dict[str, str | None] = {}
@@ -409,16 +429,24 @@ class CalibrationService:
     def _correct_rows(self, arrived: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
         """Correct and publish, straight from the rows of one bulk read, the lone samples of
         devices that only need correcting (``_lone_sample_device``): what ``on_mag`` does with
-        their one-sample blocks, without making them. Returns the payloads left for the block
-        path (other devices', and those the bulk read did not accept)."""
+        their one-sample blocks, without making them. A key corrected so before, whose device,
+        state, encoder and fit still hold (``_still_steady``), goes without looking them up
+        again. Returns the payloads left for the block path (other devices', and those the bulk
+        read did not accept)."""
+        self._refresh_if_store_changed()
         per_key: dict[str, list[bytes]] = {}
         for key, payload in arrived:
             per_key.setdefault(key, []).append(payload)
-        lone = {
-            key: device
-            for key, payloads in per_key.items()
-            if (device := self._lone_sample_device(key, len(payloads))) is not None
-        }
+        steady = self._steady
+        lone: dict[str, SteadyCorrection | str] = {}
+        for key, payloads in per_key.items():
+            if len(payloads) != 1:
+                continue
+            known = steady.get(key)
+            if known is not None and self._still_steady(known):
+                lone[key] = known
+            elif (device := self._lone_sample_device(key, 1)) is not None:
+                lone[key] = device
         if not lone:
             return arrived
         left = [(key, payload) for key, payload in arrived if key not in lone]
@@ -428,19 +456,45 @@ class CalibrationService:
             columns.column(name).tolist() for name in ("t_device", "counter", "t_host")
         )
         readings = columns.column("magnetic_field").tolist()
-        for row, (key, device) in enumerate(lone.items()):
+        named = columns.texts("device")
+        corrected = 0
+        for row, (key, known) in enumerate(lone.items()):
             if not accepted[row]:
                 left.append((key, per_key[key][0]))
                 continue
             reading = readings[row]
             try:
+                if type(known) is SteadyCorrection and known.named == named[row]:
+                    known.state.keep_one(reading)
+                    field = known.fit.calibration.apply_one(*reading)
+                    payload = known.encoder.encode(t_device[row], counter[row], t_host[row], field)
+                    known.state.publisher.put(payload, counter[row])
+                    corrected += 1
+                    continue
+                device = known.device if type(known) is SteadyCorrection else known
                 state, _ = self.devices.get(device, DeviceState)
                 state.keep_one(reading)
-                self._correct_one(device, state, columns.value("device", row), reading,
-                                  t_device[row], counter[row], t_host[row])  # fmt: skip
+                fit = self._correct_one(device, state, named[row], reading,
+                                        t_device[row], counter[row], t_host[row])  # fmt: skip
+                if fit is not None and state.encoder is not None:
+                    steady[key] = SteadyCorrection(device, named[row], state, state.encoder, fit)
             except (messages.PayloadError, ValueError) as exc:
                 self.service.reject(key, exc)
+        if corrected:
+            self.service.count("corrected_samples", corrected)
         return left
+
+    def _still_steady(self, known: SteadyCorrection) -> bool:
+        """Whether the lone samples of a key corrected as ``known`` are still corrected so:
+        its device owned here by the live instances, collecting no session, with the same state
+        (not expired; heard from now on) and the same active fit."""
+        device = known.device
+        return (
+            self._owners.get(device) == self.instance
+            and device not in self.sessions
+            and self.active.get(device) is known.fit
+            and self.devices.find(device) is known.state
+        )
 
     def _correction(self, device: str, state: DeviceState, samples: int) -> StoredFit | None:
         """The active fit that corrects ``samples`` samples of ``device``, counted, with the
@@ -464,15 +518,17 @@ class CalibrationService:
         t_device: float,
         counter: int,
         t_host: float,
-    ) -> None:
+    ) -> StoredFit | None:
         """One raw ``reading`` (three floats) of ``device`` (its payload's device field
-        ``named``), corrected by the active fit and published as a packed one-sample payload."""
+        ``named``), corrected by the active fit and published as a packed one-sample payload;
+        the fit, None when the device has none."""
         fit = self._correction(device, state, 1)
         if fit is None:
-            return
+            return None
         corrected = fit.calibration.apply_one(*reading)
         encoder = state.encoder_for(named, fit.calibration.field.unit, fit.version)
         state.publisher.put(encoder.encode(t_device, counter, t_host, corrected), counter)
+        return fit
 
     def on_mag(self, key: str, block: messages.MagBlock) -> None:
         """A mag/raw block: into the session if one is collecting, corrected if a fit is active."""
@@ -739,6 +795,7 @@ class CalibrationService:
                     continue
                 self.active.pop(name, None)
                 self.last_result.pop(name, None)
+            self._steady = {k: v for k, v in self._steady.items() if v.device != name}
             if state.publisher is not None:
                 self.service.drop_publisher(state.publisher)
             self.service.count("devices_expired")
