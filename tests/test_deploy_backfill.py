@@ -243,6 +243,7 @@ def test_the_recorder_fetches_what_a_link_dropped_and_ends_with_every_sample(tmp
         assert wait_until(lambda: recorder.written == 50, 20), recorder.details()
         assert recorder.backfilled == 30
         assert recorder.lost_total == 0 and not recorder.details()["missing"]
+        assert service.declared_keys == {"magstep/dev/d1/imu"}, "the key recorded is declared"
         service.stop()
     writer.close()
     found, skipped = mcap_reader.read_device_blocks(next(tmp_path.glob("*.mcap")), {"imu": "imu"})

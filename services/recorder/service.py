@@ -239,8 +239,12 @@ class Recorder:
             self._record_many(entries, received_ns)
 
     def _stream(self, key: str) -> _Stream:
+        """What the recorder keeps per key, made on its first sample, when the key is also
+        declared on the session (Service.declare_key: zenoh then routes the key's samples
+        without matching each against the recorder's wildcard)."""
         stream = self._streams.get(key)
         if stream is None:
+            self.service.declare_key(key)
             parsed = keys.parse_device_key(self.service.namespace, key)
             stream = self._streams[key] = _Stream(
                 parsed, backfill.is_recoverable(key), parsed is not None and parsed[1] in _FITS
