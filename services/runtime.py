@@ -213,6 +213,9 @@ class Service:
         reasons = self.rejections.totals()
         if reasons:
             details["rejected_by_reason"] = reasons
+        declared = len(self.declared_keys)
+        if declared:
+            details["declared_keys"] = declared
         for provider in self._details:
             try:
                 details.update(provider())

@@ -384,6 +384,7 @@ def test_the_live_server_sends_poses_to_a_websocket_client(tmp_path, router_endp
     assert status is not None, "the malformed payloads were not counted as rejected"
     assert status.counters["rejected"] == len(MALFORMED)
     assert status.details["channels"] == 5, "pose, tf, state, track and imu"
+    assert status.details["declared_keys"] == 2, "the pose and imu keys forwarded"
 
 
 MALFORMED = [

@@ -356,6 +356,7 @@ def test_malformed_poses_on_the_bus_are_counted_and_the_good_ones_shown(tmp_path
     assert device and device["poses"] == 5 and device["pose"]["x"] == pytest.approx(1.2 * 0.04)
     assert status.counters["rejected"] == len(bad) and status.counters["poses"] == 5
     assert status.details["devices"] == 1
+    assert status.details["declared_keys"] == 1, "the pose key, declared once a pose was read"
     assert (tmp_path / "web.log").read_text().count("rejected key=") == len(bad)
 
 

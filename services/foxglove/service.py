@@ -193,3 +193,5 @@ def _drain(service: Service, subscriber: Any, bridge: FoxgloveBridge) -> None:
         except Exception:
             service.count("rejected")
             log.exception("forward_failed key=%s", key)
+            continue
+        service.declare_key(key)

@@ -148,6 +148,7 @@ class BusSide:
                 self.service.count("rejected")
                 log.warning("rejected key=%s reason=%s", key, exc)
                 continue
+            self.service.declare_key(key)
             with self.lock:
                 self.view.add_pose(parsed[0], block)
             self.service.count("poses", len(block))
