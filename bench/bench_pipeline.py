@@ -3,13 +3,15 @@ navigation instances, calibration (an active fit per device, so navigation is ma
 recorder, each a process on a loopback router.
 
 Per (N, K) it prints the pose latency (p50/p99, from the publisher's put of a sample to the
-arrival of its pose at a subscriber), the samples lost anywhere (navigation, calibration, the
-corrected fields between calibration and navigation, recorder), how far the publisher fell
-behind its real-time schedule (back-pressure; a late publisher puts the samples due by then as
-one message, as acquisition does with what one serial read returns, and the imu samples per
-message say how often), and the CPU of every process over the measured window. Baselines in the
-same run: a process that only receives the same imu stream (the floor of taking it off the bus
-in Python; measured alone before the services start, so that it takes no CPU from them) and the
+arrival of its pose at a subscriber in this process, which declares the pose keys as the
+services' own subscribers do theirs; and the part until navigation put it, its t_host), the
+samples lost anywhere (navigation, calibration, the corrected fields between calibration and
+navigation, recorder), how far the publisher fell behind its real-time schedule
+(back-pressure; a late publisher puts the samples due by then as one message, as acquisition
+does with what one serial read returns, and the imu samples per message say how often), and the
+CPU of every process over the measured window. Baselines in the same run: a process that only
+receives the same imu stream (the floor of taking it off the bus in Python, its keys declared;
+measured alone before the services start, so that it takes no CPU from them) and the
 filter kernel alone on the same samples; and the wall time of a put beside a busy Python thread
 under CPython's 5 ms switch interval and the services' 1 ms (the wait for the GIL after a put).
 Then the largest N that holds (p99 <= 10 ms, nothing lost, publisher never 50 ms behind) per K;
@@ -158,11 +160,14 @@ def publisher_main(args: argparse.Namespace) -> int:
 
 
 def floor_main(args: argparse.Namespace) -> int:
-    """The floor: take every imu payload off the bus (FifoChannel, own thread), nothing else."""
+    """The floor: take every imu payload off the bus (FifoChannel, own thread), nothing else;
+    the --n devices' imu keys declared on the session, as the services do theirs."""
     with zenoh.open(bus.make_config(connect=[args.endpoint])) as session:
+        declared = [session.declare_keyexpr(keys.imu("magstep", d)) for d in device_names(args.n)]
         sub = bus.ChannelSubscriber(session, "magstep/dev/*/imu", lambda s: s.payload.to_bytes())
         signal.signal(signal.SIGTERM, lambda *_: sub.close(0.1))
         sub._thread.join()
+        del declared
     return 0
 
 
@@ -417,7 +422,7 @@ def bus_floor(
     ``seconds`` with nothing else subscribed, before the services start (so that it takes no
     CPU from them); and the imu messages per second it took meanwhile."""
     floor = subprocess.Popen(
-        [sys.executable, __file__, "--floor", "--endpoint", endpoint], cwd=ROOT,
+        [sys.executable, __file__, "--floor", "--endpoint", endpoint, "--n", str(n)], cwd=ROOT,
         start_new_session=True,
     )  # fmt: skip
     try:
@@ -503,6 +508,8 @@ def run_config(
     try:
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             session.declare_subscriber("magstep/dev/*/pose", on_pose)
+            pose_keys = [session.declare_keyexpr(keys.pose("magstep", d)) for d in device_names(n)]
+            result["pose_keys_declared"] = len(pose_keys)
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
                 found = statuses(session, names)
