@@ -640,7 +640,9 @@ def run_config(
     # a field put with no subscriber (before navigation followed its device, or between two
     # owners) is taken by no one live; a take-up may fetch it from calibration's backfill.
     # The fields fetched can also hold some the previous owner took live, so at most the
-    # unmatched count as recovered.
+    # unmatched count as recovered. A field calibration counted as unmatched (its matching
+    # status not yet updated) may also have come live, which makes "mag/corrected" negative;
+    # the filter pairs a counter once, so a field given twice does no harm.
     recovered = min(unmatched, sum(s.counters.get("mag_backfilled", 0) for s in navs))
     rec = final.get("recorder")
     lost = {
@@ -693,7 +695,7 @@ def run_config(
         not killed
         and len(latencies)
         and result["latency_ms"][1] <= P99_LIMIT_MS
-        and all(v == 0 for v in lost.values())
+        and all(v == 0 or (k == "mag/corrected" and v < 0) for k, v in lost.items())
         and behind < BEHIND_LIMIT_S
         and result["all_posed"]
     )
@@ -791,6 +793,11 @@ def print_result(r: dict) -> None:
         lost += (
             f" (calibration put {unmatched} corrected fields with no subscriber, "
             f"{r['fields_recovered']} of them fetched by navigation from its backfill)"
+        )
+    if r["lost"].get("mag/corrected", 0) < 0:
+        lost += (
+            " (mag/corrected below 0: fields counted as put with no subscriber came live too "
+            "and were fetched as well; not counted as a loss)"
         )
     posed = (
         f"every device posed {r['take_up_s']:.1f} s after the first put"
