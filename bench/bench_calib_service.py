@@ -7,7 +7,9 @@ Baseline in the same run, on the same stream: a relay process that takes every m
 off the bus (FifoChannel, its own thread, as the service does) and puts it unchanged on the
 device's mag/corrected key, reading nothing: what the bus alone costs for one field in and one
 out. The ratio calibration / relay is the figure to compare between runs (the machine is
-shared). Repeats alternate the two.
+shared). The relay declares each key it sees on its session, as the services do; the same relay
+with its keys not declared shows what a wildcard subscriber that declares nothing pays. Repeats
+alternate the three.
 
     .venv/bin/python bench/bench_calib_service.py                 # N = 50, two repeats
     .venv/bin/python bench/bench_calib_service.py --devices 25 --repeats 3
@@ -43,14 +45,16 @@ from common import bus, keys  # noqa: E402
 from services.acquisition.emulator.fleet import FleetWalk  # noqa: E402
 
 MAG_RATE_HZ = 100.0
+UNDECLARED = "relay, keys not declared"
 WARMUP_S = 3.0
 READY_TIMEOUT_S = 90.0
 
 
-def relay_main(endpoint: str) -> int:
+def relay_main(endpoint: str, declare: bool = True) -> int:
     """The baseline: every mag/raw payload put again, unchanged, on its device's mag/corrected;
     each key seen declared on the session, as a service does (Service.declare_key), so that
-    zenoh routes its samples without matching each against the wildcard."""
+    zenoh routes its samples without matching each against the wildcard (unless not
+    ``declare``: what a wildcard subscriber that declares nothing pays)."""
     with zenoh.open(bus.make_config(connect=[endpoint])) as session:
         publishers: dict[str, zenoh.Publisher] = {}
         declared: list[zenoh.KeyExpr] = []
@@ -59,7 +63,8 @@ def relay_main(endpoint: str) -> int:
             key = str(sample.key_expr)
             publisher = publishers.get(key)
             if publisher is None:
-                declared.append(session.declare_keyexpr(key))
+                if declare:
+                    declared.append(session.declare_keyexpr(key))
                 corrected = key.removesuffix("/mag/raw") + "/mag/corrected"
                 publisher = publishers[key] = bus.declare_publisher(session, corrected)
             publisher.put(sample.payload.to_bytes())
@@ -138,7 +143,8 @@ def measure(
 
 
 def run(kind: str, n: int, seconds: float, folder: Path) -> dict:
-    """One measured run of ``kind`` (calibration or relay) on its own router."""
+    """One measured run of ``kind`` (calibration, relay, or the relay with its keys not
+    declared) on its own router."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = magstep("router", "--listen", endpoint, log=folder / f"{kind}-router.log")
     time.sleep(0.5)
@@ -150,7 +156,8 @@ def run(kind: str, n: int, seconds: float, folder: Path) -> dict:
                           "--instance", "cal", log=folder / "calibration.log")  # fmt: skip
     else:
         process = subprocess.Popen(
-            [sys.executable, __file__, "--relay", "--endpoint", endpoint], cwd=ROOT,
+            [sys.executable, __file__, "--relay", "--endpoint", endpoint,
+             *(["--undeclared"] if kind == UNDECLARED else [])], cwd=ROOT,
             start_new_session=True,
         )  # fmt: skip
     try:
@@ -175,7 +182,7 @@ def run(kind: str, n: int, seconds: float, folder: Path) -> dict:
 
 def show(kind: str, n: int, r: dict) -> None:
     split = ", ".join(f"{g} {100 * v:.1f}%" for g, v in r["threads"].items())
-    print(f"  {kind:<11} {100 * r['cpu']:5.1f}% of a core  {r['us_per_field']:6.1f} us per "
+    print(f"  {kind:<24} {100 * r['cpu']:5.1f}% of a core  {r['us_per_field']:6.1f} us per "
           f"field ({r['fields_per_s']:.0f} fields/s of {n * MAG_RATE_HZ:.0f} put)  by thread: "
           f"{split}")  # fmt: skip
 
@@ -187,9 +194,10 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--undeclared", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.relay:
-        return relay_main(args.endpoint)
+        return relay_main(args.endpoint, declare=not args.undeclared)
     print(f"calibration as a process, N={args.devices} devices' mag/raw at {MAG_RATE_HZ:.0f} "
           f"Hz, {args.seconds:.0f} s windows; baseline: a relay putting each payload back "
           f"unread")  # fmt: skip
@@ -203,6 +211,10 @@ def main() -> int:
             show("calibration", args.devices, calibration)
             ratios.append(calibration["us_per_field"] / relay["us_per_field"])
             print(f"  calibration / relay per field: {ratios[-1]:.2f}x")
+            undeclared = run(UNDECLARED, args.devices, args.seconds, Path(tmp))
+            show(UNDECLARED, args.devices, undeclared)
+            extra = undeclared["us_per_field"] - relay["us_per_field"]
+            print(f"  keys not declared: {extra:+.1f} us per field against the relay")
     print("calibration / relay per field, each repeat: " + ", ".join(f"{r:.2f}x" for r in ratios))
     return 0
 
