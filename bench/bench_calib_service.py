@@ -22,7 +22,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -76,27 +75,19 @@ def relay_main(endpoint: str, declare: bool = True) -> int:
 
 
 class Counter:
-    """Corrected fields arriving at this process (FifoChannel, drained by a thread)."""
+    """Corrected fields arriving at this process (bus.ChannelSubscriber, its own thread)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.count = 0
-        self._sub = session.declare_subscriber(
-            "magstep/dev/*/mag/corrected", zenoh.handlers.FifoChannel(100_000)
+        self._sub = bus.ChannelSubscriber(
+            session, "magstep/dev/*/mag/corrected", self._one, capacity=100_000
         )
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._drain, daemon=True)
-        self._thread.start()
 
-    def _drain(self) -> None:
-        while not self._stop.is_set():
-            while self._sub.try_recv() is not None:
-                self.count += 1
-            time.sleep(0.002)
+    def _one(self, _sample: zenoh.Sample) -> None:
+        self.count += 1
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self._sub.undeclare()
+        self._sub.close(1.0)
 
 
 def measure(

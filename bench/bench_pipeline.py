@@ -163,11 +163,10 @@ def floor_main(args: argparse.Namespace) -> int:
     """The floor: take every imu payload off the bus (FifoChannel, own thread), nothing else;
     the --n devices' imu keys declared on the session, as the services do theirs."""
     with zenoh.open(bus.make_config(connect=[args.endpoint])) as session:
-        declared = [session.declare_keyexpr(keys.imu("magstep", d)) for d in device_names(args.n)]
+        _declared = [session.declare_keyexpr(keys.imu("magstep", d)) for d in device_names(args.n)]
         sub = bus.ChannelSubscriber(session, "magstep/dev/*/imu", lambda s: s.payload.to_bytes())
         signal.signal(signal.SIGTERM, lambda *_: sub.close(0.1))
         sub._thread.join()
-        del declared
     return 0
 
 
@@ -508,8 +507,7 @@ def run_config(
     try:
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             session.declare_subscriber("magstep/dev/*/pose", on_pose)
-            pose_keys = [session.declare_keyexpr(keys.pose("magstep", d)) for d in device_names(n)]
-            result["pose_keys_declared"] = len(pose_keys)
+            _pose_keys = [session.declare_keyexpr(keys.pose("magstep", d)) for d in device_names(n)]
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
                 found = statuses(session, names)
