@@ -247,7 +247,9 @@ class Service:
         ``announce()`` declares it once the service has subscribed to what it must see before
         others see it; with ``status`` False too, ``announce()`` declares status first, for a
         service that must answer its own queries as soon as status lists it), install logging
-        and signals."""
+        and signals. The heap is settled before status answers, so that a service whose details
+        were added before ``start`` never answers without them (the collection takes up to
+        hundreds of milliseconds under load)."""
         root = logging.getLogger()
         self._formatters = {handler: handler.formatter for handler in root.handlers}
         for handler in root.handlers:
@@ -258,13 +260,13 @@ class Service:
             signal.signal(signal.SIGINT, self._on_signal)
             signal.signal(signal.SIGTERM, self._on_signal)
         self.session = bus.open_session(self._config)
+        self.settle_heap()
         if status:
             self._declare_status()
         if announce:
             self.announce()
         self._ticker = threading.Thread(target=self._tick, name="periodic", daemon=True)
         self._ticker.start()
-        self.settle_heap()
         self.log.info("started host=%s pid=%d namespace=%s", self.host, os.getpid(), self.namespace)
         return self
 

@@ -148,6 +148,27 @@ def test_service_navigates_published_walk(tmp_path):
     assert "rejected" in log
 
 
+def test_status_carries_readiness_from_the_first_answer(tmp_path):
+    """Status answers only once its details are in: a client polling from the start sees
+    ``ready`` in every answer, never a status without it (settling the heap after status was
+    declared left a window of tens of milliseconds, more under load, where answers had none)."""
+    answers: list[dict] = []
+    with navigation_service(tmp_path) as (endpoint, nav):
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+
+            def ready() -> bool:
+                for reply in session.get("magstep/status/navigation/*", timeout=1.0):
+                    if reply.ok is not None:
+                        status = messages.decode(reply.ok.payload.to_bytes(), "status")
+                        answers.append(status.details)
+                return bool(answers) and answers[-1].get("ready") is True
+
+            assert wait_until(ready, 90, 0.01), (tmp_path / "nav.log").read_text()
+        assert nav.poll() is None, "navigation died"
+    without = [sorted(a) for a in answers if "ready" not in a or "params" not in a]
+    assert not without, f"{len(without)} of {len(answers)} answers lacked readiness: {without[:3]}"
+
+
 def navigation_counters(session: zenoh.Session) -> dict[str, int] | None:
     for reply in session.get("magstep/status/navigation/*", timeout=5.0):
         if reply.ok is not None:

@@ -1331,9 +1331,9 @@ class NavigationService:
         kept); when others navigate, it loads the kernel first and only then follows devices and
         declares itself, so no device moves to it before it can navigate it."""
         ns = self.service.namespace
+        self.service.add_details(self.details)
         self.service.start(announce=False)
         try:
-            self.service.add_details(self.details)
             self.service.add_periodic(self.expire_devices)
             assert self.service.session is not None
             self.service.subscribe(

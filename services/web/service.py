@@ -96,6 +96,7 @@ class BusSide:
 
     def start(self) -> None:
         """Open the session and start the pose drain and the poller."""
+        self.service.add_details(self.details)
         service = self.service.start()
         session = service.session
         assert session is not None
@@ -108,7 +109,6 @@ class BusSide:
         )
         service.add_closer(poses.undeclare)
         service.add_closer(alive.undeclare)
-        service.add_details(self.details)
         for target, name in ((self._drain, "web-poses"), (self._poll, "web-poller")):
             thread = threading.Thread(target=target, args=(poses,), name=name, daemon=True)
             thread.start()
