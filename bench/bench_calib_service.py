@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import process_bench  # noqa: E402
 import zenoh  # noqa: E402
 from bench_pipeline import (  # noqa: E402
     ROOT,
@@ -38,6 +39,7 @@ from bench_pipeline import (  # noqa: E402
     store_with_fits,
     thread_group_cpu_s,
 )
+from process_bench import thread_split  # noqa: E402
 from procstat import cpu_s  # noqa: E402
 
 from common import bus, keys  # noqa: E402
@@ -172,19 +174,13 @@ def run(kind: str, n: int, seconds: float, folder: Path) -> dict:
 
 
 def show(kind: str, n: int, r: dict) -> None:
-    split = ", ".join(f"{g} {100 * v:.1f}%" for g, v in r["threads"].items())
     print(f"  {kind:<24} {100 * r['cpu']:5.1f}% of a core  {r['us_per_field']:6.1f} us per "
           f"field ({r['fields_per_s']:.0f} fields/s of {n * MAG_RATE_HZ:.0f} put)  by thread: "
-          f"{split}")  # fmt: skip
+          f"{thread_split(r['threads'])}")  # fmt: skip
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--devices", type=int, default=50)
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser = process_bench.parser(__doc__, 50)
     parser.add_argument("--undeclared", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.relay:
