@@ -30,11 +30,14 @@ class Collector:
         self.lock = threading.Lock()
         self.imu: list[messages.ImuBlock] = []
         self.mag: list[messages.MagBlock] = []
+        self.imu_payloads: list[bytes] = []
 
     def on_imu(self, sample: zenoh.Sample) -> None:
-        block = messages.decode(bus.sample_bytes(sample), "imu")
+        payload = bus.sample_bytes(sample)
+        block = messages.decode(payload, "imu")
         with self.lock:
             self.imu.append(block)
+            self.imu_payloads.append(payload)
 
     def on_mag(self, sample: zenoh.Sample) -> None:
         block = messages.decode(bus.sample_bytes(sample), "mag")
@@ -98,6 +101,13 @@ def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):
                 expected = np.float32(motion.value("MagneticField", int(counter)))
                 assert np.array_equal(block.magnetic_field[k], expected.astype(np.float64))
         assert checked >= 200
+        # a lone sample's payload is packed directly: the bytes encode gives for its block
+        with collector.lock:
+            payloads = list(zip(collector.imu, collector.imu_payloads, strict=True))
+        lone = [(block, payload) for block, payload in payloads if len(block) == 1]
+        assert len(lone) >= 100
+        assert all(messages.encode(block) == payload for block, payload in lone)
+        assert all(block.status is not None for block, _ in lone), "StatusWord is in the defaults"
         counters = collector.counters()
         assert np.all(np.diff(counters) >= 1)
         t_device = np.concatenate([b.t_device for b in imu_blocks])

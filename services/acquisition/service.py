@@ -21,6 +21,7 @@ import serial
 
 from common import keys, messages
 from common.bus import BusSettings
+from common.imu_payload import ImuEncoder
 from common.limits import CATCH_UP_S, DEFAULT_LIMITS
 from common.mt import commands, mtdata2, tables
 from common.mt.mtdata2 import MTData2Decoder
@@ -150,12 +151,17 @@ def blocks(
             status=_optional_column(inertial, "status", np.int64),
         )
     if magnetic:
-        mag = messages.MagBlock(
-            **_time_columns(device, magnetic),
-            magnetic_field=np.array([s.mag for s in magnetic]),
-            unit="normalised",
-        )
+        mag = mag_block(device, magnetic)
     return imu, mag
+
+
+def mag_block(device: str, magnetic: list[Sample]) -> messages.MagBlock:
+    """The ``mag/raw`` block of samples that each have a magnetometer reading."""
+    return messages.MagBlock(
+        **_time_columns(device, magnetic),
+        magnetic_field=np.array([s.mag for s in magnetic]),
+        unit="normalised",
+    )
 
 
 class Acquisition:
@@ -168,6 +174,7 @@ class Acquisition:
         self.settings = settings
         self.name: str | None = settings.name and keys.validate_name(settings.name, "device name")
         self._publishers: dict[str, object] = {}
+        self._imu_encoder: ImuEncoder | None = None
         self.info: dict[str, object] = {"source": settings.device}
         if details:
             service.add_details(lambda: dict(self.info))
@@ -198,6 +205,8 @@ class Acquisition:
         if not samples or self.name is None:
             return
         self._ensure_publishers()
+        if len(samples) == 1 and self._publish_lone(samples[0]):
+            return
         try:
             imu, mag = blocks(self.name, samples)
         except (ValueError, messages.PayloadError) as exc:
@@ -213,6 +222,38 @@ class Acquisition:
                 self.service.count("rejected", len(block))
                 self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
         self.service.count("samples", len(samples))
+
+    def _publish_lone(self, sample: Sample) -> bool:
+        """Publish a sample that is a message of its own, its imu payload packed directly
+        (common.imu_payload, the same bytes as its one-sample block) and its magnetometer
+        field, if any, as a block; False, with nothing published, for a sample the packed
+        payload does not cover (no acc or gyr, or DeltaV/DeltaQ)."""
+        if (
+            sample.acc is None
+            or sample.gyr is None
+            or sample.delta_v is not None
+            or sample.delta_q is not None
+        ):
+            return False
+        encoder = self._imu_encoder
+        if encoder is None or encoder.device != self.name:
+            encoder = self._imu_encoder = ImuEncoder(self.name)
+        try:
+            payload = encoder.encode(sample.t_device, sample.counter, sample.t_host,
+                                     sample.acc, sample.gyr, sample.status)  # fmt: skip
+        except messages.PayloadError as exc:
+            self.service.count("rejected", 1)
+            self.service.log.warning("block_rejected kind=imu reason=%s", exc)
+        else:
+            self._publishers["imu"].put(payload, sample.counter)
+        if sample.mag is not None:
+            try:
+                self._publishers["mag"].put(mag_block(encoder.device, [sample]))
+            except messages.PayloadError as exc:
+                self.service.count("rejected", 1)
+                self.service.log.warning("block_rejected kind=mag reason=%s", exc)
+        self.service.count("samples", 1)
+        return True
 
     def _publish_live(self, samples: list[Sample]) -> None:
         for block in backlog_blocks(samples, self.settings.block):

@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 
 from common import backfill, keys, messages
+from common.imu_payload import ImuEncoder
 from common.limits import CATCH_UP_S, DEFAULT_LIMITS
 from common.sim.scenarios import walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, SensorData, simulate
@@ -63,11 +64,18 @@ class FleetWalk:
             data = simulate(truth, imu, magnetometer, seed=k)
             self.data.append(data)
         self.samples = min(int(self.duration_s * self.rate_hz), min(len(d.t) for d in self.data))
+        self._encoders = [ImuEncoder(name) for name in self.names]
 
     def imu_payload(self, device: int, index: int, t_host: float, samples: int = 1) -> bytes:
         """The imu message of the ``samples`` samples up to ``index`` (msgpack of the wire
-        contract, packed directly), all received at ``t_host``."""
+        contract, packed directly; one sample as acquisition packs it, common.imu_payload), all
+        received at ``t_host``."""
         data = self.data[device]
+        if samples == 1:
+            return self._encoders[device].encode(
+                float(data.t[index]), index, t_host, data.acc[index].tolist(),
+                data.gyr[index].tolist(),
+            )  # fmt: skip
         rows = slice(index - samples + 1, index + 1)
         return msgpack.packb(
             {

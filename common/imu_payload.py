@@ -1,0 +1,82 @@
+"""One inertial sample as an ``imu`` payload of the wire contract, packed directly: byte for byte
+what ``messages.encode`` gives for that sample's one-sample ImuBlock, without building the block,
+its arrays and a msgpack map. A sample goes out for every device at the inertial rate (400 Hz),
+one per message unless acquisition is told to send blocks."""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+
+import msgpack
+import numpy as np
+
+from common import messages
+
+_FLOAT = struct.Struct(">d")
+_XYZ = struct.Struct(">BdBdBd")
+
+
+class ImuEncoder:
+    """The payload of one sample of ``device``: device time, counter, host time, acceleration
+    and rate of turn, and the status word when the sample has one (the optional ``status``
+    field; a sample with DeltaV or DeltaQ goes through ``messages.encode``)."""
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+        pack = msgpack.packb
+        self._heads = {}
+        for fields, with_status in ((9, False), (10, True)):
+            head = bytes([0x80 | fields])
+            head += b"".join(pack(x) for x in ("v", messages.SCHEMA_VERSION, "type", "imu"))
+            head += pack("n") + pack(1) + pack("device") + pack(device)
+            self._heads[with_status] = head + pack("t_device") + b"\x91\xcb"
+        self._counter = pack("counter") + b"\x91"
+        self._t_host = pack("t_host") + b"\x91\xcb"
+        self._acc = pack("acc") + b"\x91\x93"
+        self._gyr = pack("gyr") + b"\x91\x93"
+        self._status = pack("status") + b"\x91"
+
+    def encode(
+        self,
+        t_device: float,
+        counter: int,
+        t_host: float,
+        acc: Sequence[float],
+        gyr: Sequence[float],
+        status: int | None = None,
+    ) -> bytes:
+        """The payload of the sample at device time ``t_device`` (s), unwrapped packet
+        ``counter``, host time ``t_host`` (s, Unix), acceleration ``acc`` (m/s², three floats),
+        rate of turn ``gyr`` (rad/s) and StatusWord ``status``; what ``messages.encode`` refuses
+        (a non-finite value) raises as it does there."""
+        ax, ay, az = acc
+        gx, gy, gz = gyr
+        if not math.isfinite(t_device + t_host + ax + ay + az + gx + gy + gz):
+            return messages.encode(
+                messages.ImuBlock(
+                    device=self.device,
+                    t_device=np.array([t_device], dtype=float),
+                    counter=np.array([counter], dtype=np.int64),
+                    t_host=np.array([t_host], dtype=float),
+                    acc=np.array([acc], dtype=float),
+                    gyr=np.array([gyr], dtype=float),
+                    status=None if status is None else np.array([status], dtype=np.int64),
+                )
+            )
+        parts = [
+            self._heads[status is not None],
+            _FLOAT.pack(t_device),
+            self._counter,
+            msgpack.packb(counter),
+            self._t_host,
+            _FLOAT.pack(t_host),
+            self._acc,
+            _XYZ.pack(0xCB, ax, 0xCB, ay, 0xCB, az),
+            self._gyr,
+            _XYZ.pack(0xCB, gx, 0xCB, gy, 0xCB, gz),
+        ]
+        if status is not None:
+            parts += (self._status, msgpack.packb(status))
+        return b"".join(parts)
