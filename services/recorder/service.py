@@ -150,14 +150,15 @@ class Recorder:
         self._pending: list[zenoh.Sample] = []
         self.foxglove = FoxgloveConverter()
         self._ticker: threading.Thread | None = None
+        service.add_details(self.details)
 
     def start(self) -> None:
         """Load the bulk reader's compiled code (so that no sample waits for it), subscribe and
-        start the chunk timer; the service must be started."""
+        start the chunk timer; the service must be started. (The status details are added when
+        the recorder is made, so that a status answered before this has them.)"""
         assert self.service.session is not None
         self.service.add_closer(self.publish_counters)
         self.service.add_closer(self.writer.close)
-        self.service.add_details(self.details)
         bulk_decode.load()
         self._subscriber = bus.ChannelSubscriber(
             self.service.session,
@@ -583,8 +584,8 @@ def run(
         },
         fsync=fsync,
     )
+    recorder = Recorder(service, writer, key_expr, queue=queue)
     with service:
-        recorder = Recorder(service, writer, key_expr, queue=queue)
         recorder.start()
         service.wait()
     return 0
