@@ -386,11 +386,13 @@ class _Subscription:
         handler: Callable[[zenoh.Sample], None],
         channel: Any,
         on_error: Callable[[zenoh.Sample, BaseException], None] | None = None,
+        remote_only: bool = False,
     ) -> None:
         self.key_expr = key_expr
         self._handler = handler
         self._on_error = on_error
-        self._subscriber = session.declare_subscriber(key_expr, channel)
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._subscriber = session.declare_subscriber(key_expr, channel, allowed_origin=origin)
         self._channel = self._subscriber.handler
 
     def _undeclare(self) -> None:
@@ -407,7 +409,8 @@ class ChannelSubscriber(_Subscription):
     the session's callback thread. A handler that raises is logged and counted through
     ``on_error``; the thread carries on. The thread takes what has queued in one go (at most
     ``max_batch`` samples) and calls ``flush()`` after each such batch, so that a consumer can
-    do the work of several samples at once (and publish once) when it falls behind.
+    do the work of several samples at once (and publish once) when it falls behind. With
+    ``remote_only`` the session's own puts are not delivered (zenoh ``allowed_origin``).
     """
 
     def __init__(
@@ -420,8 +423,11 @@ class ChannelSubscriber(_Subscription):
         name: str | None = None,
         flush: Callable[[], None] | None = None,
         max_batch: int = 256,
+        remote_only: bool = False,
     ) -> None:
-        super().__init__(session, key_expr, handler, zenoh.handlers.FifoChannel(capacity), on_error)
+        super().__init__(
+            session, key_expr, handler, zenoh.handlers.FifoChannel(capacity), on_error, remote_only
+        )
         self._flush = flush
         self._max_batch = max(1, max_batch)
         self._thread = threading.Thread(

@@ -382,6 +382,7 @@ class Service:
         capacity: int = 4096,
         admit: Callable[[str], None] | None = None,
         flush: Callable[[], None] | None = None,
+        remote_only: bool = False,
     ) -> bus.ChannelSubscriber:
         """Subscribe; ``handler(key, message)`` gets decoded messages of ``kind`` (a message KIND,
         ``"any"`` for every type, None for the raw bytes).
@@ -393,6 +394,7 @@ class Service:
         may refuse a sample by its key alone, before its payload is even decoded. ``flush()``
         runs after each batch of samples the subscription's thread took off its channel at once
         (see bus.ChannelSubscriber), for handlers that defer work to do it once per batch.
+        With ``remote_only`` what this service's own session puts is not delivered.
         """
 
         on_sample, on_error = self._sample_handlers(handler, kind, admit, "*" in key_expr)
@@ -403,6 +405,7 @@ class Service:
             capacity=capacity,
             on_error=on_error,
             flush=flush,
+            remote_only=remote_only,
         )
         self._subscribers.append(sub)
         return sub

@@ -220,6 +220,36 @@ def test_a_subscription_takes_what_queued_in_batches_and_flushes_after_each():
     assert batches[0] == 50 and max(batches) == 50 and len(batches) < 200
 
 
+def test_a_remote_only_subscription_skips_its_own_sessions_puts():
+    """Navigation takes the other instances' filter states, never its own: a ``remote_only``
+    subscription gets what another session puts and none of what its own session puts on the
+    same keys, while a plain one on that session gets both."""
+    port = free_port()
+    own_conf = bus.make_config(listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    other_conf = bus.make_config(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    remote: list[bytes] = []
+    every: list[bytes] = []
+    with zenoh.open(own_conf) as own, zenoh.open(other_conf) as other:
+        only = bus.ChannelSubscriber(
+            own, "t/*/state", lambda s: remote.append(s.payload.to_bytes()), remote_only=True
+        )
+        plain = bus.ChannelSubscriber(
+            own, "t/*/state", lambda s: every.append(s.payload.to_bytes())
+        )
+        mine = bus.declare_publisher(own, "t/a/state")
+        theirs = bus.declare_publisher(other, "t/b/state")
+        assert wait_until(lambda: theirs.matching_status.matching, 10)
+        for i in range(20):
+            mine.put(b"own %d" % i)
+            theirs.put(b"other %d" % i)
+        assert wait_until(lambda: len(every) == 40 and len(remote) == 20, 10), (every, remote)
+        time.sleep(0.2)
+        only.close()
+        plain.close()
+    assert remote == [b"other %d" % i for i in range(20)]
+    assert sorted(every) == sorted([b"own %d" % i for i in range(20)] + remote)
+
+
 def test_a_burst_of_signals_stops_a_service_once(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_magstep("router", "--listen", endpoint, log_path=tmp_path / "router.log")

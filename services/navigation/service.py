@@ -1337,8 +1337,9 @@ class NavigationService:
             self.service.add_periodic(self.expire_devices)
             assert self.service.session is not None
             self.service.subscribe(
-                keys.all_devices(ns, "nav/state"), self.on_state, kind="nav_state"
-            )
+                keys.all_devices(ns, "nav/state"), self.on_state, kind="nav_state",
+                remote_only=True,
+            )  # fmt: skip
             watcher = LiveInstances(
                 self.service.session, ns, SERVICE, self.instance, self.set_instances
             )
