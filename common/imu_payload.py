@@ -16,6 +16,7 @@ from common import messages
 
 _FLOAT = struct.Struct(">d")
 _XYZ = struct.Struct(">BdBdBd")
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
 class ImuEncoder:
@@ -49,11 +50,18 @@ class ImuEncoder:
     ) -> bytes:
         """The payload of the sample at device time ``t_device`` (s), unwrapped packet
         ``counter``, host time ``t_host`` (s, Unix), acceleration ``acc`` (m/s², three floats),
-        rate of turn ``gyr`` (rad/s) and StatusWord ``status``; what ``messages.encode`` refuses
-        (a non-finite value) raises as it does there."""
+        rate of turn ``gyr`` (rad/s) and StatusWord ``status`` (counter and status taken as
+        integers, as the block's int64 columns take them); what the block path refuses (a
+        non-finite value, an integer beyond 64 bits) raises as it does there."""
         ax, ay, az = acc
         gx, gy, gz = gyr
-        if not math.isfinite(t_device + t_host + ax + ay + az + gx + gy + gz):
+        counter = int(counter)
+        status = None if status is None else int(status)
+        if not (
+            math.isfinite(t_device + t_host + ax + ay + az + gx + gy + gz)
+            and _INT64_MIN <= counter <= _INT64_MAX
+            and (status is None or _INT64_MIN <= status <= _INT64_MAX)
+        ):
             return messages.encode(
                 messages.ImuBlock(
                     device=self.device,

@@ -247,9 +247,10 @@ class Service:
         ``announce()`` declares it once the service has subscribed to what it must see before
         others see it; with ``status`` False too, ``announce()`` declares status first, for a
         service that must answer its own queries as soon as status lists it), install logging
-        and signals. The heap is settled before status answers, so that a service whose details
-        were added before ``start`` never answers without them (the collection takes up to
-        hundreds of milliseconds under load)."""
+        and signals. The heap is settled before status and liveliness are declared: a service that
+        adds its details just after ``start`` has them before any query can be answered, where
+        before the collection (tens to hundreds of milliseconds under load) left a window
+        answered without them."""
         root = logging.getLogger()
         self._formatters = {handler: handler.formatter for handler in root.handlers}
         for handler in root.handlers:

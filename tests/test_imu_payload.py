@@ -51,6 +51,27 @@ def test_every_finite_sample_is_the_bytes_of_its_block_and_reads_back_exactly():
                 assert read.status.tolist() == [status]
 
 
+def test_numbers_of_other_types_pack_as_the_blocks_int64_and_float64_columns_take_them():
+    encoder = ImuEncoder("d")
+    cases = [
+        (np.float64(1.5), np.int64(9), 1.7e9, (0, 1, 2), (True, False, 0), np.uint32(7)),
+        (2.0, 5.0, 1.7e9, np.float32([0.1, 0.2, 9.8]), np.array([0.0, -0.0, 1.0]), True),
+        (3.0, 2**63 - 1, 1.7e9, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0), 2**40),
+    ]
+    for t, counter, t_host, acc, gyr, status in cases:
+        payload = encoder.encode(t, counter, t_host, acc, gyr, status)
+        block = one_sample_block("d", t, counter, t_host, acc, gyr, status)
+        assert payload == messages.encode(block)
+        assert messages.decode(payload, "imu").counter.tolist() == [int(counter)]
+
+
+def test_a_counter_beyond_64_bits_is_refused_as_the_block_refuses_it():
+    with pytest.raises(OverflowError):
+        one_sample_block("d", 1.0, 2**63, 1.7e9, (0.0,) * 3, (0.0,) * 3, None)
+    with pytest.raises(OverflowError):
+        ImuEncoder("d").encode(1.0, 2**63, 1.7e9, (0.0,) * 3, (0.0,) * 3)
+
+
 def test_float32_readings_as_an_mti_gives_them_pack_as_their_block_does():
     encoder = ImuEncoder("077005A1")
     acc = tuple(float(x) for x in np.float32([0.12345678, -9.80665, 3.3e-7]))
@@ -76,7 +97,9 @@ def test_a_non_finite_value_is_refused_with_encodes_message(bad, value):
     assert str(packed_error.value) == str(general_error.value)
 
 
-def test_acquisition_refuses_a_non_finite_lone_sample_and_publishes_the_rest(router_endpoint):
+def test_acquisition_refuses_a_non_finite_lone_sample_and_publishes_the_rest(
+    router_endpoint, caplog
+):
     """A lone sample with a NaN reading is counted as rejected and logged; its magnetometer
     field, the samples around it and their counters go out."""
     from conftest import wait_until
@@ -110,3 +133,5 @@ def test_acquisition_refuses_a_non_finite_lone_sample_and_publishes_the_rest(rou
     assert [b.counter.tolist() for b in received["imu"]] == [[0], [2]]
     assert [b.counter.tolist() for b in received["mag"]] == [[0], [1], [2]]
     assert counters["rejected"] == 1 and counters["samples"] == 3
+    refused = [r.getMessage() for r in caplog.records if "block_rejected" in r.getMessage()]
+    assert len(refused) == 1 and "kind=imu" in refused[0] and "non-finite" in refused[0]

@@ -241,7 +241,7 @@ class Acquisition:
         try:
             payload = encoder.encode(sample.t_device, sample.counter, sample.t_host,
                                      sample.acc, sample.gyr, sample.status)  # fmt: skip
-        except messages.PayloadError as exc:
+        except (ValueError, TypeError, OverflowError, messages.PayloadError) as exc:
             self.service.count("rejected", 1)
             self.service.log.warning("block_rejected kind=imu reason=%s", exc)
         else:
@@ -249,7 +249,7 @@ class Acquisition:
         if sample.mag is not None:
             try:
                 self._publishers["mag"].put(mag_block(encoder.device, [sample]))
-            except messages.PayloadError as exc:
+            except (ValueError, TypeError, messages.PayloadError) as exc:
                 self.service.count("rejected", 1)
                 self.service.log.warning("block_rejected kind=mag reason=%s", exc)
         self.service.count("samples", 1)

@@ -1336,6 +1336,7 @@ class NavigationService:
         try:
             self.service.add_periodic(self.expire_devices)
             assert self.service.session is not None
+            # remote only: this session puts no state but this instance's own (on_state drops them)
             self.service.subscribe(
                 keys.all_devices(ns, "nav/state"), self.on_state, kind="nav_state",
                 remote_only=True,
