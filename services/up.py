@@ -201,6 +201,13 @@ def run_up(args: argparse.Namespace) -> int:
         return 1
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     service = Service("up", bus_settings(args), config=conf, instance=args.instance)
+    children = [Child(name, argv) for name, argv in child_commands(args, endpoint)]
+    service.add_details(
+        lambda: {
+            c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
+            for c in children
+        }
+    )
     try:
         service.start()
     except Exception as exc:
@@ -210,13 +217,6 @@ def run_up(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    children = [Child(name, argv) for name, argv in child_commands(args, endpoint)]
-    service.add_details(
-        lambda: {
-            c.name: {"pid": c.process.pid if c.process else None, "restarts": c.restarts}
-            for c in children
-        }
-    )
     try:
         for child in children:
             _start(child, args.log_dir)

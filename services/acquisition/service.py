@@ -399,8 +399,11 @@ def _start_embedded_emulator(
 
 def _run_emulated_devices(service: Service, settings: AcquisitionSettings) -> None:
     """N emulated MTis, each on its own pty read by its own thread; status lists them all."""
-    acquisitions = []
+    acquisitions: list[Acquisition] = []
     threads = []
+    service.add_details(
+        lambda: {"devices": {a.name or f"#{i}": dict(a.info) for i, a in enumerate(acquisitions)}}
+    )
     for index in range(settings.devices):
         link, emulator_thread = _start_embedded_emulator(service, settings, index)
         acquisition = Acquisition(service, settings, details=False)
@@ -410,9 +413,6 @@ def _run_emulated_devices(service: Service, settings: AcquisitionSettings) -> No
         )
         reader.start()
         threads += [emulator_thread, reader]
-    service.add_details(
-        lambda: {"devices": {a.name or f"#{i}": dict(a.info) for i, a in enumerate(acquisitions)}}
-    )
     service.log.info("emulating devices=%d", settings.devices)
     service.wait()
     for thread in threads:

@@ -172,8 +172,8 @@ class Ros2Adapter:
     def run(self) -> int:
         """Subscribe and republish until SIGINT or SIGTERM."""
         ns = self.service.namespace
+        self.service.add_details(lambda: {"prefix": self.prefix, "devices": len(self.devices)})
         with self.service:
-            self.service.add_details(lambda: {"prefix": self.prefix, "devices": len(self.devices)})
             self.service.add_periodic(self.publish_paths)
             self.service.add_periodic(self.expire)
             self.service.subscribe(keys.all_devices(ns, "pose"), self.on_pose, kind="pose")
