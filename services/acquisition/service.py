@@ -187,6 +187,7 @@ class Acquisition:
             ns = self.service.namespace
             self._publishers["imu"] = self.service.publisher(keys.imu(ns, self.name))
             self._publishers["mag"] = self.service.publisher(keys.mag_raw(ns, self.name))
+            self._imu_encoder = ImuEncoder(self.name)
             self.info["device"] = self.name
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
@@ -219,9 +220,13 @@ class Acquisition:
             try:
                 self._publishers[kind].put(block)
             except messages.PayloadError as exc:
-                self.service.count("rejected", len(block))
-                self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
+                self._rejected(kind, len(block), exc)
         self.service.count("samples", len(samples))
+
+    def _rejected(self, kind: str, samples: int, exc: Exception) -> None:
+        """Count and log a message of ``kind`` (imu or mag) that could not be published."""
+        self.service.count("rejected", samples)
+        self.service.log.warning("block_rejected kind=%s reason=%s", kind, exc)
 
     def _publish_lone(self, sample: Sample) -> bool:
         """Publish a sample that is a message of its own, its imu payload packed directly
@@ -235,23 +240,19 @@ class Acquisition:
             or sample.delta_q is not None
         ):
             return False
-        encoder = self._imu_encoder
-        if encoder is None or encoder.device != self.name:
-            encoder = self._imu_encoder = ImuEncoder(self.name)
+        assert self._imu_encoder is not None and self.name is not None
         try:
-            payload = encoder.encode(sample.t_device, sample.counter, sample.t_host,
-                                     sample.acc, sample.gyr, sample.status)  # fmt: skip
+            payload = self._imu_encoder.encode(sample.t_device, sample.counter, sample.t_host,
+                                               sample.acc, sample.gyr, sample.status)  # fmt: skip
         except (ValueError, TypeError, OverflowError, messages.PayloadError) as exc:
-            self.service.count("rejected", 1)
-            self.service.log.warning("block_rejected kind=imu reason=%s", exc)
+            self._rejected("imu", 1, exc)
         else:
             self._publishers["imu"].put(payload, sample.counter)
         if sample.mag is not None:
             try:
-                self._publishers["mag"].put(mag_block(encoder.device, [sample]))
+                self._publishers["mag"].put(mag_block(self.name, [sample]))
             except (ValueError, TypeError, messages.PayloadError) as exc:
-                self.service.count("rejected", 1)
-                self.service.log.warning("block_rejected kind=mag reason=%s", exc)
+                self._rejected("mag", 1, exc)
         self.service.count("samples", 1)
         return True
 
