@@ -39,7 +39,7 @@ from bench_pipeline import (  # noqa: E402
     store_with_fits,
     thread_group_cpu_s,
 )
-from process_bench import thread_split  # noqa: E402
+from process_bench import ArrivalCounter, thread_split  # noqa: E402
 from procstat import cpu_s  # noqa: E402
 
 from common import bus, keys  # noqa: E402
@@ -76,24 +76,8 @@ def relay_main(endpoint: str, declare: bool = True) -> int:
     return 0
 
 
-class Counter:
-    """Corrected fields arriving at this process (bus.ChannelSubscriber, its own thread)."""
-
-    def __init__(self, session: zenoh.Session) -> None:
-        self.count = 0
-        self._sub = bus.ChannelSubscriber(
-            session, "magstep/dev/*/mag/corrected", self._one, capacity=100_000
-        )
-
-    def _one(self, _sample: zenoh.Sample) -> None:
-        self.count += 1
-
-    def close(self) -> None:
-        self._sub.close(1.0)
-
-
 def measure(
-    session: zenoh.Session, pid: int, fleet: FleetWalk, seconds: float, counter: Counter
+    session: zenoh.Session, pid: int, fleet: FleetWalk, seconds: float, counter: ArrivalCounter
 ) -> dict:
     """Put the fleet's mag/raw in real time for WARMUP_S + ``seconds`` + 1 s; the CPU of
     ``pid`` over the ``seconds`` after the warm-up, per thread group, and the fields counted."""
@@ -155,7 +139,7 @@ def run(kind: str, n: int, seconds: float, folder: Path) -> dict:
         )  # fmt: skip
     try:
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
-            counter = Counter(session)
+            counter = ArrivalCounter(session, "magstep/dev/*/mag/corrected")
             if kind == "calibration":
                 deadline = time.monotonic() + READY_TIMEOUT_S
                 while not statuses(session, {"c": ("calibration", "cal")}):

@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 import process_bench  # noqa: E402
 import zenoh  # noqa: E402
 from bench_pipeline import ROOT, free_port, magstep, statuses, stop, thread_group_cpu_s  # noqa: E402
-from process_bench import thread_split  # noqa: E402
+from process_bench import ArrivalCounter, thread_split  # noqa: E402
 from procstat import cpu_s  # noqa: E402
 
 from common import bus, keys, messages  # noqa: E402
@@ -93,29 +93,16 @@ def relay_main(endpoint: str, devices: int, size: int) -> int:
     return 0
 
 
-class PoseCounter:
-    """Poses arriving at this process (its device keys declared, bus.ChannelSubscriber)."""
-
-    def __init__(self, session: zenoh.Session, names: list[str]) -> None:
-        self.count = 0
-        self._declared = [session.declare_keyexpr(keys.device_key(NS, n, "pose")) for n in names]
-        self._sub = bus.ChannelSubscriber(
-            session, keys.all_devices(NS, "pose"), self._one, capacity=100_000
-        )
-
-    def _one(self, _sample: zenoh.Sample) -> None:
-        self.count += 1
-
-    def close(self) -> None:
-        self._sub.close(1.0)
-
-
 def measure(session: zenoh.Session, pid: int, n: int, seconds: float) -> dict:
     """Put N devices' walk (imu and mag/corrected) in real time for WARMUP_S + ``seconds`` +
     1 s; the CPU of ``pid`` over the ``seconds`` after the warm-up, per thread group, the imu
     samples put and the poses counted meanwhile."""
     fleet = FleetWalk(n, WARMUP_S + seconds + 1.0, RATE_HZ)
-    counter = PoseCounter(session, fleet.names)
+    counter = ArrivalCounter(
+        session,
+        keys.all_devices(NS, "pose"),
+        tuple(keys.device_key(NS, name, "pose") for name in fleet.names),
+    )
     sent: list[np.ndarray] = []
     publisher = threading.Thread(
         target=lambda: sent.append(publish_fleet(session, fleet, NS, corrected_mag=True)),

@@ -1,9 +1,18 @@
 """What the benches of one service as a process against a relay share (bench_calib_service,
-bench_nav_service): their command line and the CPU split they print."""
+bench_nav_service): their command line, the counter of what reaches the bench, and the CPU
+split they print."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common import bus  # noqa: E402
 
 
 def parser(doc: str, devices: int) -> argparse.ArgumentParser:
@@ -21,3 +30,22 @@ def parser(doc: str, devices: int) -> argparse.ArgumentParser:
 def thread_split(threads: dict[str, float]) -> str:
     """A process's CPU (cores) by thread group, as percentages of a core."""
     return ", ".join(f"{group} {100 * used:.1f}%" for group, used in threads.items())
+
+
+class ArrivalCounter:
+    """Samples of ``key_expr`` arriving at this process (bus.ChannelSubscriber, its own
+    thread); the keys in ``declare`` declared on the session first, as the services declare
+    theirs (none: a wildcard subscriber that declares nothing)."""
+
+    def __init__(
+        self, session: zenoh.Session, key_expr: str, declare: tuple[str, ...] = ()
+    ) -> None:
+        self.count = 0
+        self._declared = [session.declare_keyexpr(key) for key in declare]
+        self._sub = bus.ChannelSubscriber(session, key_expr, self._one, capacity=100_000)
+
+    def _one(self, _sample: zenoh.Sample) -> None:
+        self.count += 1
+
+    def close(self) -> None:
+        self._sub.close(1.0)
