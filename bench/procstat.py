@@ -41,3 +41,11 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
             continue
         out[name] = out.get(name, 0.0) + spent
     return out
+
+
+def tcp_segments_sent() -> int:
+    """TCP segments sent so far in this network namespace (``OutSegs`` of /proc/net/snmp):
+    every connection's, loopback ones included, data and acknowledgements."""
+    lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()]
+    names, values = (line for line in lines if line[0] == "Tcp:")
+    return int(values[names.index("OutSegs")])

@@ -1,0 +1,168 @@
+"""What the bus alone costs when the same devices' imu is split over K receiving processes, as K
+navigation instances split the fleet: N devices at 400 Hz, one sample per message, put in real
+time by this process (the fleet emulator, as bench_pipeline's publisher puts them); K receivers,
+each a process that takes only its devices' imu (one subscription per device key, the keys
+declared, all read by one thread in rounds of at least 1 ms, ``bus.SubscriberGroup``, as
+navigation reads them) and does nothing with it. The devices go to the receivers by rendezvous
+hashing (common.placement), as navigation's do.
+
+Printed per K: the receivers' CPU in all and per imu message, split by thread group (zenoh's
+receive threads, the Python thread, zenoh's others), the publisher's CPU per message, and the
+TCP segments sent per message (all of the machine's, acknowledgements included: zenoh puts
+the messages that queue for one link while its sender is busy into one segment). The
+receivers do no work of their own, so what K = 2 costs beyond K = 1 is the bus's: per message
+taken off a link and per process. Repeats alternate K.
+
+    .venv/bin/python bench/bench_bus_split.py                      # N = 50, K = 1, 2, two repeats
+    .venv/bin/python bench/bench_bus_split.py --devices 25 --instances 1,2,3 --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+from bench_pipeline import ROOT, free_port, magstep, stop, thread_group_cpu_s  # noqa: E402
+from process_bench import thread_split  # noqa: E402
+from procstat import cpu_s, tcp_segments_sent  # noqa: E402
+
+from common import bus, keys, placement  # noqa: E402
+from services.acquisition.emulator.fleet import FleetWalk, device_names, publish_fleet  # noqa: E402
+
+RATE_HZ = 400.0
+WARMUP_S = 3.0
+NS = "magstep"
+CONNECT_S = 1.5
+
+
+def instance_names(k: int) -> list[str]:
+    return [f"rx-{i + 1}" for i in range(k)]
+
+
+def receiver_main(endpoint: str, devices: int, k: int, instance: str) -> int:
+    """A receiver: the imu of the devices ``instance`` owns among ``k``, taken and dropped."""
+    owners = placement.assignment(device_names(devices), instance_names(k))
+    mine = [keys.imu(NS, d) for d, owner in owners.items() if owner == instance]
+    with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+        declared = [session.declare_keyexpr(key) for key in mine]
+        group = bus.SubscriberGroup(session, name="sub-split", min_round_s=0.001)
+
+        def take(samples: list) -> None:
+            for sample in samples:
+                sample.payload.to_bytes()
+
+        for key in mine:
+            group.add(key, take, zenoh.handlers.FifoChannel(4096), batched=True)
+        stopped = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stopped.set())
+        stopped.wait()
+        group.close(1.0)
+        del declared
+    return 0
+
+
+def start_receiver(endpoint: str, n: int, k: int, name: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, __file__, "--receiver", name, "--endpoint", endpoint,
+         "--devices", str(n), "--instances", str(k)],
+        cwd=ROOT, start_new_session=True,
+    )  # fmt: skip
+
+
+def run(n: int, k: int, seconds: float, folder: Path) -> dict:
+    """One measured window of N devices split over ``k`` receivers, on its own router."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = magstep("router", "--listen", endpoint, log=folder / f"router-{k}.log")
+    time.sleep(0.5)
+    receivers = [start_receiver(endpoint, n, k, name) for name in instance_names(k)]
+    try:
+        with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+            time.sleep(CONNECT_S)
+            fleet = FleetWalk(n, WARMUP_S + seconds + 1.0, RATE_HZ)
+            sent: list[np.ndarray] = []
+            publisher = threading.Thread(
+                target=lambda: sent.append(publish_fleet(session, fleet, NS)), daemon=True
+            )
+            publisher.start()
+            time.sleep(WARMUP_S)
+            pids = [p.pid for p in receivers]
+            t0, me0, s0 = time.time(), time.process_time(), tcp_segments_sent()
+            c0 = [cpu_s(pid) for pid in pids]
+            g0 = [thread_group_cpu_s(pid) for pid in pids]
+            time.sleep(seconds)
+            t1, me1, s1 = time.time(), time.process_time(), tcp_segments_sent()
+            c1 = [cpu_s(pid) for pid in pids]
+            g1 = [thread_group_cpu_s(pid) for pid in pids]
+            publisher.join(WARMUP_S + seconds + 60)
+    finally:
+        for process in [*receivers, router]:
+            stop(process)
+    times = sent[0]
+    messages = int(np.count_nonzero((times >= t0) & (times < t1)))
+    mag = int(np.count_nonzero((times[:, ::4] >= t0) & (times[:, ::4] < t1)))
+    wall = t1 - t0
+    groups: dict[str, float] = {}
+    for before, after in zip(g0, g1, strict=True):
+        for group, spent in after.items():
+            groups[group] = groups.get(group, 0.0) + (spent - before.get(group, 0.0)) / wall
+    used = [(b - a) / wall for a, b in zip(c0, c1, strict=True)]
+    return {
+        "cpu": sum(used),
+        "each": used,
+        "threads": dict(sorted(groups.items())),
+        "messages": messages,
+        "us_per_message": 1e6 * sum(used) * wall / max(messages, 1),
+        "publisher_us": 1e6 * (me1 - me0) / max(messages + mag, 1),
+        "segments_per_message": (s1 - s0) / max(messages, 1),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--devices", type=int, default=50)
+    parser.add_argument("--instances", default="1,2", help="numbers of receivers, alternated")
+    parser.add_argument("--seconds", type=float, default=8.0)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--receiver", help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.receiver:
+        return receiver_main(args.endpoint, args.devices, int(args.instances), args.receiver)
+    counts = [int(x) for x in args.instances.split(",")]
+    print(f"the bus alone: N={args.devices} devices' imu at {RATE_HZ:.0f} Hz, one sample per "
+          f"message, split over K receiving processes that only take it; {args.seconds:.0f} s "
+          f"windows, K alternated")  # fmt: skip
+    per_message: dict[int, list[float]] = {k: [] for k in counts}
+    with tempfile.TemporaryDirectory(prefix="magstep-bench-bus-split-") as tmp:
+        for repeat in range(args.repeats):
+            for k in counts:
+                r = run(args.devices, k, args.seconds, Path(tmp))
+                per_message[k].append(r["us_per_message"])
+                each = ", ".join(f"{100 * c:.1f}%" for c in r["each"])
+                print(f"  repeat {repeat + 1} K={k}: receivers {100 * r['cpu']:5.1f}% of a core "
+                      f"({each}) = {r['us_per_message']:5.2f} us per imu message "
+                      f"({r['messages']} messages); by thread: {thread_split(r['threads'])}; "
+                      f"the publisher {r['publisher_us']:5.2f} us CPU per message put; "
+                      f"{r['segments_per_message']:.2f} TCP segments per imu message")  # fmt: skip
+    base = counts[0]
+    for k in counts[1:]:
+        ratios = ", ".join(
+            f"{b / a:.2f}x" for a, b in zip(per_message[base], per_message[k], strict=True)
+        )
+        print(f"receivers' CPU per imu message, K={k} against K={base}, each repeat: {ratios}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
