@@ -171,7 +171,9 @@ class PresenceWatch:
 
 
 def watch_presence(service: Any) -> PresenceWatch:
-    """A PresenceWatch on a started runtime Service, its list in the service's status details."""
+    """A PresenceWatch on a started runtime Service, its list in the service's status details:
+    made before the service declares its status (``Service.start(status=False)``, then
+    ``announce``), so that no answer lacks it."""
     watch = PresenceWatch(service.session, service.namespace)
     service.add_details(lambda: {"gone": watch.gone()})
     service.add_closer(watch.close)

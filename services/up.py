@@ -93,12 +93,16 @@ def run_router(args: argparse.Namespace) -> int:
         config_file=args.zenoh_config,
     )
     service = Service("router", bus_settings(args), config=conf, instance=args.instance)
-    with service:
+    service.start(announce=False, status=False)
+    try:
         watch_presence(service)
+        service.announce()
         service.log.info(
             "routing listen=%s zenoh_runtime=%s", conf.get_json("listen/endpoints"), runtime
         )
         service.wait()
+    finally:
+        service.close()
     return 0
 
 

@@ -9,8 +9,11 @@ import signal
 import subprocess
 
 import pytest
+import zenoh
 from conftest import free_port, magstep_command, wait_until
 from deployment import ProcessGroup
+
+from common import bus, messages
 
 pytestmark = pytest.mark.e2e
 
@@ -61,3 +64,23 @@ def test_status_names_a_killed_service_unreachable_and_keeps_listing_the_others(
         capture_output=True, text=True, timeout=60,
     ).stdout  # fmt: skip
     assert any("tap-host-b" in line and "unreachable" in line for line in table.splitlines())
+
+
+def test_router_status_lists_the_gone_from_its_first_answer(tmp_path, processes):
+    """The router's status carries its presence watch (``gone``) in every answer, polled every
+    10 ms from its start: the watch is made before status is declared, where it used to be
+    added to a service already answering."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    answers: list[dict] = []
+    processes.magstep("router", "router", "--listen", endpoint, "--instance", "hub")
+    with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+
+        def answered() -> bool:
+            for reply in session.get("magstep/status/router/hub", timeout=1.0):
+                if reply.ok is not None:
+                    answers.append(messages.decode(reply.ok.payload.to_bytes(), "status").details)
+            return len(answers) >= 20
+
+        assert wait_until(answered, 60, 0.01), processes.log("router")
+    without = [sorted(a) for a in answers if "gone" not in a]
+    assert not without, f"{len(without)} of {len(answers)} answers lacked 'gone': {without[:3]}"
