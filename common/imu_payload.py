@@ -6,16 +6,14 @@ one per message unless acquisition is told to send blocks."""
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Sequence
 
 import msgpack
 import numpy as np
 
 from common import messages
+from common.packed_sample import FLOAT64, ONE, ONE_FLOAT, ONE_XYZ, XYZ, head, name
 
-_FLOAT = struct.Struct(">d")
-_XYZ = struct.Struct(">BdBdBd")
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
@@ -26,18 +24,15 @@ class ImuEncoder:
 
     def __init__(self, device: str) -> None:
         self.device = device
-        pack = msgpack.packb
-        self._heads = {}
-        for fields, with_status in ((9, False), (10, True)):
-            head = bytes([0x80 | fields])
-            head += b"".join(pack(x) for x in ("v", messages.SCHEMA_VERSION, "type", "imu"))
-            head += pack("n") + pack(1) + pack("device") + pack(device)
-            self._heads[with_status] = head + pack("t_device") + b"\x91\xcb"
-        self._counter = pack("counter") + b"\x91"
-        self._t_host = pack("t_host") + b"\x91\xcb"
-        self._acc = pack("acc") + b"\x91\x93"
-        self._gyr = pack("gyr") + b"\x91\x93"
-        self._status = pack("status") + b"\x91"
+        self._heads = {
+            with_status: head(entries, "imu", device) + name("t_device", ONE_FLOAT)
+            for entries, with_status in ((9, False), (10, True))
+        }
+        self._counter = name("counter", ONE)
+        self._t_host = name("t_host", ONE_FLOAT)
+        self._acc = name("acc", ONE_XYZ)
+        self._gyr = name("gyr", ONE_XYZ)
+        self._status = name("status", ONE)
 
     def encode(
         self,
@@ -75,15 +70,15 @@ class ImuEncoder:
             )
         parts = [
             self._heads[status is not None],
-            _FLOAT.pack(t_device),
+            FLOAT64.pack(t_device),
             self._counter,
             msgpack.packb(counter),
             self._t_host,
-            _FLOAT.pack(t_host),
+            FLOAT64.pack(t_host),
             self._acc,
-            _XYZ.pack(0xCB, ax, 0xCB, ay, 0xCB, az),
+            XYZ.pack(0xCB, ax, 0xCB, ay, 0xCB, az),
             self._gyr,
-            _XYZ.pack(0xCB, gx, 0xCB, gy, 0xCB, gz),
+            XYZ.pack(0xCB, gx, 0xCB, gy, 0xCB, gz),
         ]
         if status is not None:
             parts += (self._status, msgpack.packb(status))

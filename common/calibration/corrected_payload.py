@@ -6,16 +6,13 @@ at the magnetometer's rate)."""
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Sequence
 
 import msgpack
 import numpy as np
 
 from common import messages
-
-_FLOAT = struct.Struct(">d")
-_FIELD_XYZ = struct.Struct(">BdBdBd")
+from common.packed_sample import FLOAT64, ONE, ONE_FLOAT, ONE_XYZ, XYZ, head, name
 
 
 class CorrectedEncoder:
@@ -24,13 +21,11 @@ class CorrectedEncoder:
     def __init__(self, device: str, unit: str, version: int) -> None:
         self.device, self.unit, self.version = device, unit, version
         pack = msgpack.packb
-        head = b"\x8a" + b"".join(pack(x) for x in ("v", messages.SCHEMA_VERSION, "type", "mag"))
-        head += pack("n") + pack(1) + pack("device") + pack(device)
-        self._t_device = head + pack("t_device") + b"\x91\xcb"
-        self._counter = pack("counter") + b"\x91"
-        self._t_host = pack("t_host") + b"\x91\xcb"
-        self._field = pack("magnetic_field") + b"\x91\x93"
-        self._tail = pack("unit") + pack(unit) + pack("calibration_version") + pack(version)
+        self._t_device = head(10, "mag", device) + name("t_device", ONE_FLOAT)
+        self._counter = name("counter", ONE)
+        self._t_host = name("t_host", ONE_FLOAT)
+        self._field = name("magnetic_field", ONE_XYZ)
+        self._tail = name("unit", pack(unit)) + name("calibration_version", pack(version))
 
     def encode(
         self, t_device: float, counter: int, t_host: float, field: np.ndarray | Sequence[float]
@@ -54,13 +49,13 @@ class CorrectedEncoder:
         return b"".join(
             (
                 self._t_device,
-                _FLOAT.pack(t_device),
+                FLOAT64.pack(t_device),
                 self._counter,
                 msgpack.packb(counter),
                 self._t_host,
-                _FLOAT.pack(t_host),
+                FLOAT64.pack(t_host),
                 self._field,
-                _FIELD_XYZ.pack(0xCB, x, 0xCB, y, 0xCB, z),
+                XYZ.pack(0xCB, x, 0xCB, y, 0xCB, z),
                 self._tail,
             )
         )
