@@ -13,8 +13,14 @@ the messages that queue for one link while its sender is busy into one segment).
 receivers do no work of their own, so what K = 2 costs beyond K = 1 is the bus's: per message
 taken off a link and per process. Repeats alternate K.
 
+With ``--publishers P`` the devices are put by P processes of their own instead (device k by
+process k mod P; each puts its devices' imu alone, one packed sample per message and device at
+every tick, no mag/raw), nearer a fleet of separate acquisitions, whose messages to a receiver
+share no segment; the publishers' CPU per message is then theirs summed.
+
     .venv/bin/python bench/bench_bus_split.py                      # N = 50, K = 1, 2, two repeats
     .venv/bin/python bench/bench_bus_split.py --devices 25 --instances 1,2,3 --repeats 3
+    .venv/bin/python bench/bench_bus_split.py --publishers 10       # ten publishing processes
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from process_bench import thread_split  # noqa: E402
 from procstat import cpu_s, tcp_segments_sent  # noqa: E402
 
 from common import bus, keys, placement  # noqa: E402
+from common.imu_payload import ImuEncoder  # noqa: E402
 from services.acquisition.emulator.fleet import FleetWalk, device_names, publish_fleet  # noqa: E402
 
 RATE_HZ = 400.0
@@ -72,6 +79,46 @@ def receiver_main(endpoint: str, devices: int, k: int, instance: str) -> int:
     return 0
 
 
+def publisher_main(
+    endpoint: str, devices: int, publishers: int, part: int, seconds: float, sent: Path
+) -> int:
+    """One of ``publishers`` processes: the imu of devices ``part``, ``part`` + P, ... put in
+    real time for ``seconds``, one packed sample per message and device at every tick (each
+    tick's sample put even when late); the put time of each sample saved to ``sent``,
+    (devices, samples)."""
+    names = device_names(devices)[part::publishers]
+    encoders = [ImuEncoder(name) for name in names]
+    acc, gyr = (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)
+    count = int(seconds * RATE_HZ)
+    times = np.full((len(names), count), np.nan)
+    with zenoh.open(bus.make_config(connect=[endpoint])) as session:
+        puts = [bus.declare_publisher(session, keys.imu(NS, name)) for name in names]
+        time.sleep(CONNECT_S)
+        start = time.monotonic()
+        for index in range(count):
+            delay = start + index / RATE_HZ - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            for device, (encoder, publisher) in enumerate(zip(encoders, puts, strict=True)):
+                now = time.time()
+                publisher.put(encoder.encode(index / RATE_HZ, index, now, acc, gyr))
+                times[device, index] = now
+        np.save(sent, times)
+        time.sleep(1.0)
+    return 0
+
+
+def start_publisher(
+    endpoint: str, n: int, p: int, part: int, seconds: float, sent: Path
+) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, __file__, "--publish-part", str(part), "--publishers", str(p),
+         "--endpoint", endpoint, "--devices", str(n), "--seconds", str(seconds),
+         "--sent", str(sent)],
+        cwd=ROOT, start_new_session=True,
+    )  # fmt: skip
+
+
 def start_receiver(endpoint: str, n: int, k: int, name: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, __file__, "--receiver", name, "--endpoint", endpoint,
@@ -80,37 +127,60 @@ def start_receiver(endpoint: str, n: int, k: int, name: str) -> subprocess.Popen
     )  # fmt: skip
 
 
-def run(n: int, k: int, seconds: float, folder: Path) -> dict:
-    """One measured window of N devices split over ``k`` receivers, on its own router."""
+def publisher_cpu_s(pids: list[int]) -> float:
+    """CPU seconds of this process (its fleet thread, when it publishes) and of ``pids``."""
+    return time.process_time() + sum(cpu_s(pid) for pid in pids)
+
+
+def run(n: int, k: int, seconds: float, folder: Path, publishers: int = 0) -> dict:
+    """One measured window of N devices split over ``k`` receivers, on its own router; the
+    fleet put by this process (``publishers`` 0) or by that many processes."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = magstep("router", "--listen", endpoint, log=folder / f"router-{k}.log")
     time.sleep(0.5)
     receivers = [start_receiver(endpoint, n, k, name) for name in instance_names(k)]
+    length = WARMUP_S + seconds + 1.0
+    parts = [folder / f"sent-{k}-{part}.npy" for part in range(publishers)]
+    putting: list[subprocess.Popen] = []
     try:
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             time.sleep(CONNECT_S)
-            fleet = FleetWalk(n, WARMUP_S + seconds + 1.0, RATE_HZ)
             sent: list[np.ndarray] = []
-            publisher = threading.Thread(
-                target=lambda: sent.append(publish_fleet(session, fleet, NS)), daemon=True
-            )
-            publisher.start()
+            if publishers:
+                putting = [
+                    start_publisher(endpoint, n, publishers, part, length, parts[part])
+                    for part in range(publishers)
+                ]
+                time.sleep(CONNECT_S)
+            else:
+                fleet = FleetWalk(n, length, RATE_HZ)
+                fleet_thread = threading.Thread(
+                    target=lambda: sent.append(publish_fleet(session, fleet, NS)), daemon=True
+                )
+                fleet_thread.start()
             time.sleep(WARMUP_S)
-            pids = [p.pid for p in receivers]
-            t0, me0, s0 = time.time(), time.process_time(), tcp_segments_sent()
+            pids, publisher_pids = [p.pid for p in receivers], [p.pid for p in putting]
+            t0, me0, s0 = time.time(), publisher_cpu_s(publisher_pids), tcp_segments_sent()
             c0 = [cpu_s(pid) for pid in pids]
             g0 = [thread_group_cpu_s(pid) for pid in pids]
             time.sleep(seconds)
-            t1, me1, s1 = time.time(), time.process_time(), tcp_segments_sent()
+            t1, me1, s1 = time.time(), publisher_cpu_s(publisher_pids), tcp_segments_sent()
             c1 = [cpu_s(pid) for pid in pids]
             g1 = [thread_group_cpu_s(pid) for pid in pids]
-            publisher.join(WARMUP_S + seconds + 60)
+            for process in putting:
+                process.wait(length + 60)
+            if not publishers:
+                fleet_thread.join(length + 60)
     finally:
-        for process in [*receivers, router]:
+        for process in [*putting, *receivers, router]:
             stop(process)
-    times = sent[0]
+    if publishers:
+        times = np.concatenate([np.load(part) for part in parts])
+        mag = 0
+    else:
+        times = sent[0]
+        mag = int(np.count_nonzero((times[:, ::4] >= t0) & (times[:, ::4] < t1)))
     messages = int(np.count_nonzero((times >= t0) & (times < t1)))
-    mag = int(np.count_nonzero((times[:, ::4] >= t0) & (times[:, ::4] < t1)))
     wall = t1 - t0
     groups: dict[str, float] = {}
     for before, after in zip(g0, g1, strict=True):
@@ -134,20 +204,30 @@ def main() -> int:
     parser.add_argument("--instances", default="1,2", help="numbers of receivers, alternated")
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument(
+        "--publishers", type=int, default=0,
+        help="processes that put the fleet (0: the fleet emulator in this process)",
+    )  # fmt: skip
     parser.add_argument("--receiver", help=argparse.SUPPRESS)
+    parser.add_argument("--publish-part", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--sent", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.receiver:
         return receiver_main(args.endpoint, args.devices, int(args.instances), args.receiver)
+    if args.publish_part is not None:
+        return publisher_main(args.endpoint, args.devices, args.publishers, args.publish_part,
+                              args.seconds, Path(args.sent))  # fmt: skip
     counts = [int(x) for x in args.instances.split(",")]
+    source = f"{args.publishers} processes" if args.publishers else "the fleet emulator"
     print(f"the bus alone: N={args.devices} devices' imu at {RATE_HZ:.0f} Hz, one sample per "
           f"message, split over K receiving processes that only take it; {args.seconds:.0f} s "
-          f"windows, K alternated")  # fmt: skip
+          f"windows, K alternated; put by {source}")  # fmt: skip
     per_message: dict[int, list[float]] = {k: [] for k in counts}
     with tempfile.TemporaryDirectory(prefix="magstep-bench-bus-split-") as tmp:
         for repeat in range(args.repeats):
             for k in counts:
-                r = run(args.devices, k, args.seconds, Path(tmp))
+                r = run(args.devices, k, args.seconds, Path(tmp), args.publishers)
                 per_message[k].append(r["us_per_message"])
                 each = ", ".join(f"{100 * c:.1f}%" for c in r["each"])
                 print(f"  repeat {repeat + 1} K={k}: receivers {100 * r['cpu']:5.1f}% of a core "
