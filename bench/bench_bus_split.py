@@ -16,7 +16,9 @@ taken off a link and per process. Repeats alternate K.
 With ``--publishers P`` the devices are put by P processes of their own instead (device k by
 process k mod P; each puts its devices' imu alone, one packed sample per message and device at
 every tick, no mag/raw), nearer a fleet of separate acquisitions, whose messages to a receiver
-share no segment; the publishers' CPU per message is then theirs summed.
+share fewer segments; the publishers' CPU per message is then theirs summed. Messages are
+counted as put (the fleet emulator puts a device's late samples as one message; the samples
+per message are printed).
 
     .venv/bin/python bench/bench_bus_split.py                      # N = 50, K = 1, 2, two repeats
     .venv/bin/python bench/bench_bus_split.py --devices 25 --instances 1,2,3 --repeats 3
@@ -39,7 +41,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
-from bench_pipeline import ROOT, free_port, magstep, stop, thread_group_cpu_s  # noqa: E402
+from bench_pipeline import (  # noqa: E402
+    ROOT,
+    free_port,
+    magstep,
+    sends_between,
+    started_file,
+    stop,
+    thread_group_cpu_s,
+    wait_started,
+)
 from process_bench import thread_split  # noqa: E402
 from procstat import cpu_s, tcp_segments_sent  # noqa: E402
 
@@ -84,8 +95,8 @@ def publisher_main(
 ) -> int:
     """One of ``publishers`` processes: the imu of devices ``part``, ``part`` + P, ... put in
     real time for ``seconds``, one packed sample per message and device at every tick (each
-    tick's sample put even when late); the put time of each sample saved to ``sent``,
-    (devices, samples)."""
+    tick's sample put even when late); ``started_file(sent)`` made before the first put, and
+    the put time of each sample saved to ``sent``, (devices, samples)."""
     names = device_names(devices)[part::publishers]
     encoders = [ImuEncoder(name) for name in names]
     acc, gyr = (0.0, 0.0, 9.81), (0.0, 0.0, 0.0)
@@ -94,6 +105,7 @@ def publisher_main(
     with zenoh.open(bus.make_config(connect=[endpoint])) as session:
         puts = [bus.declare_publisher(session, keys.imu(NS, name)) for name in names]
         time.sleep(CONNECT_S)
+        started_file(sent).touch()
         start = time.monotonic()
         for index in range(count):
             delay = start + index / RATE_HZ - time.monotonic()
@@ -134,24 +146,30 @@ def publisher_cpu_s(pids: list[int]) -> float:
 
 def run(n: int, k: int, seconds: float, folder: Path, publishers: int = 0) -> dict:
     """One measured window of N devices split over ``k`` receivers, on its own router; the
-    fleet put by this process (``publishers`` 0) or by that many processes."""
+    fleet put by this process (``publishers`` 0) or by that many processes, the window opened
+    WARMUP_S after every publisher's first put."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = magstep("router", "--listen", endpoint, log=folder / f"router-{k}.log")
-    time.sleep(0.5)
-    receivers = [start_receiver(endpoint, n, k, name) for name in instance_names(k)]
     length = WARMUP_S + seconds + 1.0
     parts = [folder / f"sent-{k}-{part}.npy" for part in range(publishers)]
+    started: list[subprocess.Popen] = []
     putting: list[subprocess.Popen] = []
+    sent: list[np.ndarray] = []
+    fleet_thread: threading.Thread | None = None
     try:
+        started.append(magstep("router", "--listen", endpoint, log=folder / f"router-{k}.log"))
+        time.sleep(0.5)
+        receivers = []
+        for name in instance_names(k):
+            receivers.append(start_receiver(endpoint, n, k, name))
+            started.append(receivers[-1])
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
             time.sleep(CONNECT_S)
-            sent: list[np.ndarray] = []
             if publishers:
-                putting = [
-                    start_publisher(endpoint, n, publishers, part, length, parts[part])
-                    for part in range(publishers)
-                ]
-                time.sleep(CONNECT_S)
+                for part, path in enumerate(parts):
+                    putting.append(start_publisher(endpoint, n, publishers, part, length, path))
+                    started.append(putting[-1])
+                for process, part in zip(putting, parts, strict=True):
+                    wait_started(part, process)
             else:
                 fleet = FleetWalk(n, length, RATE_HZ)
                 fleet_thread = threading.Thread(
@@ -169,18 +187,20 @@ def run(n: int, k: int, seconds: float, folder: Path, publishers: int = 0) -> di
             g1 = [thread_group_cpu_s(pid) for pid in pids]
             for process in putting:
                 process.wait(length + 60)
-            if not publishers:
+            if fleet_thread is not None:
                 fleet_thread.join(length + 60)
     finally:
-        for process in [*putting, *receivers, router]:
+        for process in reversed(started):
             stop(process)
     if publishers:
         times = np.concatenate([np.load(part) for part in parts])
-        mag = 0
-    else:
+    elif sent:
         times = sent[0]
-        mag = int(np.count_nonzero((times[:, ::4] >= t0) & (times[:, ::4] < t1)))
-    messages = int(np.count_nonzero((times >= t0) & (times < t1)))
+    else:
+        raise RuntimeError("the fleet emulator put nothing (its thread failed)")
+    messages, mag = sends_between(times, t0, t1)
+    mag = mag if not publishers else 0
+    samples = int(np.count_nonzero((times >= t0) & (times < t1)))
     wall = t1 - t0
     groups: dict[str, float] = {}
     for before, after in zip(g0, g1, strict=True):
@@ -192,6 +212,7 @@ def run(n: int, k: int, seconds: float, folder: Path, publishers: int = 0) -> di
         "each": used,
         "threads": dict(sorted(groups.items())),
         "messages": messages,
+        "samples_per_message": samples / max(messages, 1),
         "us_per_message": 1e6 * sum(used) * wall / max(messages, 1),
         "publisher_us": 1e6 * (me1 - me0) / max(messages + mag, 1),
         "segments_per_message": (s1 - s0) / max(messages, 1),
@@ -232,7 +253,8 @@ def main() -> int:
                 each = ", ".join(f"{100 * c:.1f}%" for c in r["each"])
                 print(f"  repeat {repeat + 1} K={k}: receivers {100 * r['cpu']:5.1f}% of a core "
                       f"({each}) = {r['us_per_message']:5.2f} us per imu message "
-                      f"({r['messages']} messages); by thread: {thread_split(r['threads'])}; "
+                      f"({r['messages']} messages, {r['samples_per_message']:.2f} samples each); "
+                      f"by thread: {thread_split(r['threads'])}; "
                       f"the publisher {r['publisher_us']:5.2f} us CPU per message put; "
                       f"{r['segments_per_message']:.2f} TCP segments per imu message")  # fmt: skip
     base = counts[0]
