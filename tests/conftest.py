@@ -108,6 +108,17 @@ def status_entries(endpoint: str) -> list[dict]:
     return json.loads(out.stdout) if out.returncode == 0 else []
 
 
+def status_answers(session, key_expr: str, timeout_s: float = 1.0) -> list:
+    """The status (messages.Status) of each service answering ``key_expr`` on a zenoh session."""
+    from common import messages
+
+    return [
+        messages.decode(reply.ok.payload.to_bytes(), "status")
+        for reply in session.get(key_expr, timeout=timeout_s)
+        if reply.ok is not None
+    ]
+
+
 def services_up(endpoint: str) -> set[str]:
     """Names of the services `magstep status` lists."""
     return {entry["service"] for entry in status_entries(endpoint)}

@@ -10,10 +10,10 @@ import subprocess
 
 import pytest
 import zenoh
-from conftest import free_port, magstep_command, wait_until
+from conftest import free_port, magstep_command, status_answers, wait_until
 from deployment import ProcessGroup
 
-from common import bus, messages
+from common import bus
 
 pytestmark = pytest.mark.e2e
 
@@ -76,9 +76,7 @@ def test_router_status_lists_the_gone_from_its_first_answer(tmp_path, processes)
     with zenoh.open(bus.make_config(connect=[endpoint])) as session:
 
         def answered() -> bool:
-            for reply in session.get("magstep/status/router/hub", timeout=1.0):
-                if reply.ok is not None:
-                    answers.append(messages.decode(reply.ok.payload.to_bytes(), "status").details)
+            answers.extend(s.details for s in status_answers(session, "magstep/status/router/hub"))
             return len(answers) >= 20
 
         assert wait_until(answered, 60, 0.01), processes.log("router")

@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, wait_until
+from conftest import free_port, start_magstep, status_answers, wait_until
 from test_ins import walk_like
 
 from common import bus, messages
@@ -157,10 +157,8 @@ def test_status_carries_readiness_from_the_first_answer(tmp_path):
         with zenoh.open(bus.make_config(connect=[endpoint])) as session:
 
             def ready() -> bool:
-                for reply in session.get("magstep/status/navigation/*", timeout=1.0):
-                    if reply.ok is not None:
-                        status = messages.decode(reply.ok.payload.to_bytes(), "status")
-                        answers.append(status.details)
+                found = status_answers(session, "magstep/status/navigation/*")
+                answers.extend(status.details for status in found)
                 return bool(answers) and answers[-1].get("ready") is True
 
             assert wait_until(ready, 90, 0.01), (tmp_path / "nav.log").read_text()
