@@ -22,6 +22,7 @@ from conftest import (
     run_calib,
     served_history,
     start_magstep,
+    status_answers,
     stop_process,
     wait_until,
 )
@@ -262,11 +263,8 @@ def test_bad_session_requests(tmp_path, router_endpoint):
         raw.put(b"\xc1")
 
         def rejected():
-            for reply in session.get(keys.status("magstep", "calibration", "bad"), timeout=5.0):
-                if reply.ok is not None:
-                    status = messages.decode(reply.ok.payload.to_bytes(), "status")
-                    return status.counters.get("rejected", 0) >= 3
-            return False
+            answers = status_answers(session, keys.status("magstep", "calibration", "bad"), 5.0)
+            return bool(answers) and answers[0].counters.get("rejected", 0) >= 3
 
         assert wait_until(rejected, 30, 0.5)
         assert run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0  # still serving

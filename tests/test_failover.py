@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, stop_process, wait_until
+from conftest import free_port, start_magstep, status_answers, stop_process, wait_until
 
 from common import bus, messages, placement
 from common.ins import kernel as K
@@ -37,10 +37,8 @@ def navigation_status(session: zenoh.Session, names=("nav-a", "nav-b")) -> dict[
     """The status of each navigation instance that answers, by instance name."""
     found = {}
     for name in names:
-        for reply in session.get(f"magstep/status/navigation/{name}", timeout=3.0):
-            if reply.ok is not None:
-                status = messages.decode(reply.ok.payload.to_bytes(), "status")
-                found[status.instance] = {**status.details, "counters": status.counters}
+        for status in status_answers(session, f"magstep/status/navigation/{name}", 3.0):
+            found[status.instance] = {**status.details, "counters": status.counters}
     return found
 
 

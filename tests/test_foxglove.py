@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, stop_process, wait_until
+from conftest import free_port, start_magstep, status_answers, stop_process, wait_until
 from mcap.reader import make_reader
 
 from common import bus, keys, messages
@@ -264,11 +264,8 @@ def test_a_recordings_foxglove_channels_decode_by_their_declared_encodings(
             sent = 20 * 4 + 2
 
             def written() -> bool:
-                for reply in session.get(keys.status(NS, "recorder", "foxrec"), timeout=1.0):
-                    if reply.ok is not None:
-                        status = messages.decode(bus.sample_bytes(reply.ok), "status")
-                        return status.counters.get("written", 0) >= sent
-                return False
+                answers = status_answers(session, keys.status(NS, "recorder", "foxrec"), 1.0)
+                return bool(answers) and answers[0].counters.get("written", 0) >= sent
 
             assert wait_until(written, 30), (tmp_path / "rec.log").read_text()
     finally:
@@ -362,11 +359,9 @@ def test_the_live_server_sends_poses_to_a_websocket_client(tmp_path, router_endp
         poses = asyncio.run(receive_poses())
 
         def counted():
-            for reply in session.get(f"{NS}/status/foxglove/*", timeout=5.0):
-                if reply.ok is not None:
-                    answer = messages.decode(bus.sample_bytes(reply.ok), "status")
-                    if answer.counters.get("rejected", 0) >= len(MALFORMED):
-                        return answer
+            for answer in status_answers(session, f"{NS}/status/foxglove/*", 5.0):
+                if answer.counters.get("rejected", 0) >= len(MALFORMED):
+                    return answer
             return None
 
         status = wait_until(counted, 20, 0.5)

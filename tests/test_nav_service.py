@@ -168,10 +168,8 @@ def test_status_carries_readiness_from_the_first_answer(tmp_path):
 
 
 def navigation_counters(session: zenoh.Session) -> dict[str, int] | None:
-    for reply in session.get("magstep/status/navigation/*", timeout=5.0):
-        if reply.ok is not None:
-            return messages.decode(reply.ok.payload.to_bytes(), "status").counters
-    return None
+    answers = status_answers(session, "magstep/status/navigation/*", 5.0)
+    return answers[0].counters if answers else None
 
 
 def test_devices_are_followed_by_their_presence_and_navigated_from_their_first_sample(tmp_path):
@@ -255,11 +253,8 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
             ).read_text()
 
             def status():
-                replies = list(session.get("magstep/status/navigation/*", timeout=10.0))
-                for reply in replies:
-                    if reply.ok:
-                        return messages.decode(reply.ok.payload.to_bytes(), "status")
-                return None
+                answers = status_answers(session, "magstep/status/navigation/*", 10.0)
+                return answers[0] if answers else None
 
             answer = wait_until(status, 30)
             assert answer is not None

@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, magstep_command, start_magstep, wait_until
+from conftest import free_port, magstep_command, start_magstep, status_answers, wait_until
 from mcap.reader import make_reader
 
 from common import bus, keys, messages
@@ -106,10 +106,8 @@ def bus_config(endpoint: str) -> zenoh.Config:
 
 
 def recorder_status(session: zenoh.Session, instance: str) -> messages.Status | None:
-    for reply in session.get(keys.status(NS, "recorder", instance), timeout=2.0):
-        if reply.ok is not None:
-            return messages.decode(bus.sample_bytes(reply.ok), "status")
-    return None
+    answers = status_answers(session, keys.status(NS, "recorder", instance), 2.0)
+    return answers[0] if answers else None
 
 
 def start_recorder(tmp_path, endpoint: str, name: str, *extra: str) -> subprocess.Popen:

@@ -9,7 +9,14 @@ import json
 import msgpack
 import numpy as np
 import pytest
-from conftest import free_port, run_magstep, start_magstep, stop_process, wait_until
+from conftest import (
+    free_port,
+    run_magstep,
+    start_magstep,
+    status_answers,
+    stop_process,
+    wait_until,
+)
 from test_foxglove import DEV, NS, T0, walk_poses
 
 from common import keys, messages
@@ -312,10 +319,8 @@ def service_status(endpoint: str, service: str) -> messages.Status | None:
 
     conf = bus.make_config(mode="client", listen=[], connect=[endpoint])
     with zenoh.open(conf) as session:
-        for reply in session.get(f"{NS}/status/{service}/*", timeout=2.0):
-            if reply.ok is not None:
-                return messages.decode(bus.sample_bytes(reply.ok), "status")
-    return None
+        answers = status_answers(session, f"{NS}/status/{service}/*", 2.0)
+    return answers[0] if answers else None
 
 
 @pytest.mark.e2e
