@@ -53,19 +53,33 @@ def test_report_writes_three_valid_pngs(tmp_path):
 
 
 def test_report_with_a_given_fit(tmp_path):
+    """`--fit JSON` draws that fit, not one made on the file: a fit with its hard iron moved
+    10 µT leaves |B| spread more than the file's own fit does."""
     samples = sample_file(tmp_path)
     fit = run("calib", "fit", samples, "--field-ut", "50", "--json")
     assert fit.returncode == 0, fit.stderr
+    assert json.loads(fit.stdout)["unit"] == "uT"
+    own = tmp_path / "own"
+    mine = run("report", "calib", samples, "--field-ut", "50", "--out", str(own),
+               "--store", str(tmp_path / "none"))  # fmt: skip
+    assert mine.returncode == 0 and mine.stdout.startswith("drawing a fit on this file"), mine
+    moved = json.loads(fit.stdout)
+    moved["hard_iron"] = (np.asarray(moved["hard_iron"]) + [10.0, 0.0, 0.0]).tolist()
     fit_path = tmp_path / "fit.json"
-    fit_path.write_text(fit.stdout)
+    fit_path.write_text(json.dumps(moved))
     out = tmp_path / "given"
     result = run("report", "calib", samples, "--fit", str(fit_path), "--out", str(out))
     assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("drawing fit from fit.json"), result.stdout
     names = sorted(p.name for p in out.iterdir())
     assert names == ["calib_ellipsoid.png", "calib_magnitude.png", "calib_sphere.png"]
     for path in out.iterdir():
         check_png(path)
-    assert json.loads(fit.stdout)["unit"] == "uT"
+    drawn = drawn_in(out / "calib_magnitude.png")
+    assert drawn["fit"] == "fit from fit.json"
+    spreads = drawn["spread_percent"], drawn_in(own / "calib_magnitude.png")["spread_percent"]
+    print("spread of |B| with the moved fit, with the file's own fit (%):", spreads)
+    assert spreads[0] > 3 * spreads[1]
 
 
 def test_report_of_a_refused_set_and_a_bad_fit_file(tmp_path):

@@ -217,10 +217,11 @@ def test_a_host_time_that_is_no_time_since_the_epoch_leaves_its_sample_out(bad):
     assert converter.skipped == 1
     assert [m.log_time_ns for m in out] == [round(t * 1e9) for t in good[1:]]
     poses = msgpack.unpackb(walk_poses(0, 3, rate_hz=400.0))
+    good = list(poses["t_host"][:-1])
     poses["t_host"][-1] = bad
     out = converter.convert(keys.pose(NS, DEV), poses)
     assert converter.skipped == 1 + 2, "the last pose and the track stamped with its time"
-    assert out and all(m.log_time_ns >= 0 for m in out)
+    assert sorted({m.log_time_ns for m in out}) == [round(t * 1e9) for t in good]
     assert not any(m.topic.endswith("/track") for m in out)
 
 

@@ -40,13 +40,12 @@ POSE_GAP_BOUND_S = 3.0
 
 
 class PoseWatch:
-    """Host arrival times and positions of the real device's poses."""
+    """Host arrival times and device times of the real device's poses."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.arrivals: list[float] = []
         self.device_times: list[float] = []
-        self.positions: list[np.ndarray] = []
 
     def on_pose(self, sample: zenoh.Sample) -> None:
         try:
@@ -56,24 +55,18 @@ class PoseWatch:
         with self.lock:
             self.arrivals.append(time.monotonic())
             self.device_times.append(float(block.t_device[-1]))
-            self.positions.append(block.position[-1].copy())
 
     def longest_gap_s(self, since: float) -> float:
         with self.lock:
             times = [since, *[t for t in self.arrivals if t >= since], time.monotonic()]
         return float(np.max(np.diff(times)))
 
-    def fastest_m_s(self, since: float) -> float:
-        """The highest speed between consecutive poses (a jump shows as an absurd one)."""
+    def device_times_since(self, since: float) -> np.ndarray:
+        """Device times (s) of the poses that arrived since ``since`` (host monotonic)."""
         with self.lock:
-            kept = [
-                (t, p) for t, p in zip(self.arrivals, self.positions, strict=True) if t >= since
-            ]
-        if len(kept) < 2:
-            return 0.0
-        times = np.array([t for t, _ in kept])
-        steps = np.linalg.norm(np.diff(np.array([p for _, p in kept])[:, :2], axis=0), axis=1)
-        return float(np.max(steps / np.maximum(np.diff(times), 0.05)))
+            return np.array(
+                [d for t, d in zip(self.arrivals, self.device_times, strict=True) if t >= since]
+            )
 
 
 class System:
@@ -171,6 +164,7 @@ def report(title: str, system: System, since: float, baseline_s: float) -> float
     memory = ", ".join(f"{k} {v:.0f}" for k, v in sorted(peaks.items()))
     print(f"\n{title}: longest pose gap {gap:.3f} s (quiet, same run: {baseline_s:.3f} s); "
           f"peak memory MiB {memory}")  # fmt: skip
+    assert set(peaks) >= set(SERVICES), f"no peak memory read for {set(SERVICES) - set(peaks)}"
     assert all(v < MEMORY_BOUND_MIB for v in peaks.values()), peaks
     verdict = "within" if gap < POSE_GAP_LIMIT_S else "over"
     print(f"{title}: {verdict} the {POSE_GAP_LIMIT_S:.1f} s target")
@@ -194,7 +188,6 @@ def test_an_oversized_block_is_refused_and_poses_go_on(system):
     restarts_before = system.entry("navigation")["details"]["devices"][DEVICE]["restarts"]
     quiet_since = time.monotonic()
     baseline = quiet_gap_s(system)
-    quiet_speed = system.poses.fastest_m_s(quiet_since)
     since = time.monotonic()
     pub = system.publisher(keys.imu(NS, DEVICE))
     huge = imu_payload(DEVICE, 333_334, t0=1e4)
@@ -207,8 +200,9 @@ def test_an_oversized_block_is_refused_and_poses_go_on(system):
     pub.put(imu_payload(DEVICE, 2_001, t0=2e4))
     time.sleep(4.0)
     report("oversized block", system, since, baseline)
-    speed = system.poses.fastest_m_s(since)
-    print(f"fastest foot between poses: {speed:.1f} m/s (quiet, same run: {quiet_speed:.1f} m/s)")
+    posed = system.poses.device_times_since(quiet_since)
+    assert len(posed) > 100 and np.all(np.diff(posed) > 0), "poses went back in device time"
+    assert posed[-1] < 1e3, "the refused blocks' samples (device time 1e4 s on) were navigated"
     device = system.entry("navigation")["details"]["devices"][DEVICE]
     assert device["restarts"] == restarts_before, "the filter restarted: the track jumped"
     navigation = system.entry("navigation")
@@ -245,7 +239,9 @@ def test_a_flood_of_devices_is_bounded_and_expires(system):
     assert DEVICE in devices
     # the devices beyond the limit are not even followed
     assert navigation["details"]["present_ignored"] >= 3_000 - MAX_DEVICES
-    size = len(json.dumps(status_entries(system.endpoint)))
+    entries = status_entries(system.endpoint)
+    assert {e["service"] for e in entries} >= set(SERVICES), entries
+    size = len(json.dumps(entries))
     print(f"status --json: {size} bytes with the flood's devices held")
     assert size < 200_000
     report("device flood", system, since, baseline)

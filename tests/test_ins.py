@@ -246,11 +246,15 @@ def test_detectors_find_the_stances(detector):
 
 
 def test_fixed_and_auto_threshold_differ_only_by_choice():
+    """On a clean walk the adaptive threshold stays at its floor, the fixed threshold, and the
+    two modes give the same track: the mode chooses the threshold, not the filter."""
     t, acc, gyr = walk_like()
     fixed = navigate(t, acc, gyr, params=NavParams(auto_threshold=False))
     auto = navigate(t, acc, gyr, params=NavParams(auto_threshold=True))
     assert fixed.info["stance_threshold"] == NavParams().threshold
-    assert auto.info["stance_threshold"] >= NavParams().threshold
+    assert auto.info["stance_threshold"] == NavParams().threshold
+    np.testing.assert_array_equal(auto.stance, fixed.stance)
+    np.testing.assert_array_equal(auto.position, fixed.position)
 
 
 def test_auto_threshold_rises_over_a_noisy_stance_that_the_fixed_one_misses():

@@ -128,7 +128,7 @@ def test_replay_filters_keys_moves_namespace_and_keeps_bytes(tmp_path):
     assert result.sent == 44 and result.per_key == {"lab2/dev/d1/imu": 44} and result.complete
 
 
-def test_replay_at_real_rate_sends_everything_in_order(tmp_path):
+def test_replay_paced_at_twice_real_time_sends_everything_in_order(tmp_path):
     items = [
         ("magstep/dev/d1/imu", messages.encode(imu(i, 1)), 10**18 + i * 10_000_000)
         for i in range(10)
