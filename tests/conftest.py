@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from typing import NoReturn
 
 import pytest
 
@@ -17,14 +18,18 @@ PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
 SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
 
 
+def missing_here(reason: str) -> NoReturn:
+    """Skip for something this machine lacks; under CI=true, where .ci/run provides it, fail."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(reason)
+    pytest.skip(reason)
+
+
 def shared_data_path(rel: str) -> pathlib.Path:
     """Path of a file under ../shared/data; skips when absent, fails when absent under CI=true."""
     path = SHARED_DATA / rel
     if not path.exists():
-        reason = f"shared recording not found: {path}"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(reason)
-        pytest.skip(reason)
+        missing_here(f"shared recording not found: {path}")
     return path
 
 

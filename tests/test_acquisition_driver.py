@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
@@ -178,6 +179,20 @@ def test_no_device_on_a_loop_url_is_a_clear_error():
             driver.connect()
     finally:
         driver.close()
+
+
+def test_a_serial_line_with_no_device_on_it_is_a_clear_error():
+    """A pseudo-terminal nobody serves (a cable with no MTi at its end): nothing answers the
+    GoToConfig, and connect says so instead of hanging."""
+    master, slave = os.openpty()
+    driver = MTDriver(os.ttyname(slave), find_baud=False, reply_timeout_s=0.05)
+    try:
+        with pytest.raises(DeviceNotResponding, match="GoToConfigAck"):
+            driver.connect()
+    finally:
+        driver.close()
+        os.close(slave)
+        os.close(master)
 
 
 class ShortDeviceIdMTi(emulator.EmulatedMTi):

@@ -22,7 +22,7 @@ import sys
 import time
 
 import pytest
-from conftest import PROJECT_ROOT, magstep_command, wait_until
+from conftest import PROJECT_ROOT, magstep_command, missing_here, wait_until
 from deployment import (
     ACL_MATRIX,
     DEVICE,
@@ -120,17 +120,17 @@ class Lan:
 @pytest.fixture
 def lan():
     if shutil.which("ip") is None:
-        pytest.skip("the ip command (iproute2) is not installed")
+        missing_here("the ip command (iproute2) is not installed")
     if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
+        missing_here("network namespaces need root")
     if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed (make-site.sh needs it)")
+        missing_here("openssl is not installed (make-site.sh needs it)")
     net = Lan(f"ms{os.getpid()}")
     try:
         net.build()
     except RuntimeError as exc:
         net.destroy()
-        pytest.skip(f"network namespaces are not available here: {exc}")
+        missing_here(f"network namespaces are not available here: {exc}")
     try:
         yield net
     finally:

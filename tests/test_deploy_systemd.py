@@ -12,7 +12,7 @@ import subprocess
 import tomllib
 
 import pytest
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, missing_here
 
 from services.cli import build_parser
 
@@ -130,7 +130,7 @@ def test_systemd_analyze_verify_accepts_the_units(tmp_path):
     `systemd-analyze verify` requires to exist; any complaint about a unit fails the test."""
     local_script = pathlib.Path(PROJECT_ROOT / ".venv" / "bin" / "magstep")
     if not local_script.exists():
-        pytest.skip(f"no console script at {local_script} (run make install)")
+        missing_here(f"no console script at {local_script} (run make install)")
     for name in UNITS:
         text = (SYSTEMD_DIR / name).read_text().replace(INSTALLED_SCRIPT, str(local_script))
         (tmp_path / name).write_text(text)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import shared_data_path
+from conftest import missing_here, shared_data_path
 
 from common.ins.filter import NavParams
 from common.ins.tuning import (
@@ -41,7 +41,7 @@ def walks() -> list[Walk]:
     folder = shared_data_path("foot")
     found = tracked_walks(folder)
     if len(found) < 20:
-        pytest.skip(f"{len(found)} VICON walks in {folder}; the fold needs the shared 25")
+        missing_here(f"{len(found)} VICON walks in {folder}; the fold needs the shared 25")
     return found
 
 

@@ -17,6 +17,7 @@ import pytest
 from conftest import (
     PROJECT_ROOT,
     free_port,
+    missing_here,
     start_magstep,
     status_entries,
     stop_process,
@@ -37,10 +38,7 @@ OUTPUT = PROJECT_ROOT / "tests" / "output"
 def _need_browser() -> None:
     if headless.available():
         return
-    reason = "chromium and chromedriver are not installed (.ci/run installs them)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(reason)
-    pytest.skip(reason)
+    missing_here("chromium and chromedriver are not installed (.ci/run installs them)")
 
 
 @pytest.fixture(scope="module")
