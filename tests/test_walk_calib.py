@@ -311,6 +311,8 @@ def test_calib_fit_walk_on_an_mt_byte_log_and_a_recording(tmp_path):
 
 
 def test_a_device_restart_or_bad_times_restart_the_filter_and_lose_nothing_after():
+    """Device time going back (a restarted device) and samples with no time restart the
+    in-use filter; what comes after is checked as a fresh filter checks it, check for check."""
     case = walk_case(2, duration_s=60.0)
     d = case.data
     estimator = InUseCalibration(case_field(case), active=true_calibration(case))
@@ -320,10 +322,15 @@ def test_a_device_restart_or_bad_times_restart_the_filter_and_lose_nothing_after
     assert checked > 10 and [e for kind, e in first if kind == "health"]
     t = d.t[:half].copy()
     t[::7] = np.nan
-    again = estimator.push(t, d.acc[:half], d.gyr[:half], d.mag[:half])
-    again += estimator.push(d.t[:half], d.acc[:half], d.gyr[:half], d.mag[:half])
+    timeless = estimator.push(t, d.acc[:half], d.gyr[:half], d.mag[:half])
+    again = estimator.push(d.t[:half], d.acc[:half], d.gyr[:half], d.mag[:half])
     assert estimator.monitor.checked > checked
-    assert all(h["passed"] for kind, h in again if kind == "health")
+    assert all(h["passed"] for kind, h in timeless + again if kind == "health")
+    fresh = InUseCalibration(case_field(case), active=true_calibration(case))
+    alone = fresh.push(d.t[:half], d.acc[:half], d.gyr[:half], d.mag[:half])
+    compared = ("t_s", "norm", "angle_deg", "samples", "passed", "state")
+    after = [{k: h[k] for k in compared} for kind, h in again if kind == "health"]
+    assert after and after == [{k: h[k] for k in compared} for kind, h in alone if kind == "health"]
 
 
 def replace_data(data, part: slice):
