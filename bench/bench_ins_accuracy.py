@@ -10,7 +10,9 @@ beside it the same choice without the loop guard. Printed per walk: the held-out
 error beside `pyshoe_optimal_armse_m` (PyShoe's best detector and threshold, tuned on that very
 walk), then the medians against the targets. Alternatives in the same run, each over all walks:
 the shipped defaults (the same choice made on all days), the earlier defaults (the second of them,
-with the trailing stance hold, is not among the loop limits), a fixed SHOE threshold. Closed loops
+with the trailing stance hold, is not among the loop limits), a fixed SHOE threshold; per walk
+with the shipped defaults, the track's scale against the truth and how far the truth moved
+inside the filter's stances (where the steps fall short). Closed loops
 and a simulated 200 m walk (seed 1, and the mean over seeds 1-8) with the shipped and the earlier
 defaults; where the shipped stance hold and the trailing one differ on the real recordings.
 `--quick` scores the default and alternative sets only.
@@ -29,7 +31,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from common.ins.evaluation import track_errors  # noqa: E402
+from common.ins.evaluation import motion_in_stance, track_errors, track_scale  # noqa: E402
 from common.ins.filter import NavParams, navigate  # noqa: E402
 from common.ins.smoother import navigate_smoothed  # noqa: E402
 from common.ins.tuning import (  # noqa: E402
@@ -167,6 +169,31 @@ def offline(walks, folds, causal, changes, reference) -> None:
     print(medians(smoothed[:, 0], smoothed[:, 1], reference))
 
 
+def where_it_falls_short(walks) -> None:
+    """Per walk, with the shipped defaults: the scale of the track against the truth (the
+    similarity fit's; above 1 when the track is shorter) and the truth's net motion inside the
+    filter's stances (common.ins.evaluation.motion_in_stance), the steps' share a zero-velocity
+    update cut short."""
+    print("\n== shipped defaults, all walks: the track's scale against the truth (above 1: shorter "
+          "than the truth) and how far the truth moved inside the filter's stances")  # fmt: skip
+    print("| walk | ARMSE (m) | PyShoe optimum (m) | scale | stances | moved in stances (m) "
+          "| of the path |\n|---|---|---|---|---|---|---|")  # fmt: skip
+    scales, fractions = [], []
+    for walk in walks:
+        r = score_walk(walk, NavParams())
+        inside = (walk.truth_t >= r["track"].t[0]) & (walk.truth_t <= r["track"].t[-1])
+        scale = track_scale(r["aligned"], walk.truth_xy[inside])
+        moved = motion_in_stance(r["track"].t, r["track"].stance, walk.truth_t, walk.truth_xy)
+        scales.append(scale)
+        fractions.append(moved["fraction"])
+        print(f"| {walk.name} | {r['armse_m']:.3f} | {walk.reference_armse_m:.3f} | {scale:.3f} "
+              f"| {moved['stances']} | {moved['stance_moved_m']:.3f} "
+              f"| {100 * moved['fraction']:.1f} % |")  # fmt: skip
+    print(f"median scale {np.median(scales):.3f} (range {min(scales):.3f}-{max(scales):.3f}); "
+          f"median share of the path moved inside stances {100 * np.median(fractions):.1f} % "
+          f"(worst {100 * max(fractions):.1f} %)")  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="no cross-validation search")
@@ -228,6 +255,8 @@ def main() -> int:
         print(" ".join(f"{a:.3f}" for a in armse))
         print(medians(armse, ends, reference))
         print(f"2-D RMSE median {np.median(rmse):.4f} m, worst {rmse.max():.3f} m")
+
+    where_it_falls_short(walks)
 
     sets = {"shipped defaults": NavParams(), **EARLIER}
     print("\n== closed loops and simulation: end from start (m, % of distance walked)")

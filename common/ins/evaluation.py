@@ -57,3 +57,59 @@ def track_errors(
         "aligned": aligned,
         "t": tt,
     }
+
+
+def track_scale(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """The scale s of the best similarity s·R·estimate + b ≈ truth (least squares, Umeyama
+    1991, eq. 42), both (n, 2) at the same times: above 1 when the estimated track is shorter
+    than the truth (steps underestimated), below 1 when it is longer."""
+    e = estimate - estimate.mean(axis=0)
+    t = truth - truth.mean(axis=0)
+    spread = float(np.sum(e**2))
+    if spread == 0.0:
+        return float("nan")
+    u, singular, vt = np.linalg.svd(t.T @ e)
+    d = np.sign(np.linalg.det(u @ vt))
+    return float((singular[0] + d * singular[1]) / spread)
+
+
+def motion_in_stance(
+    t_est: np.ndarray,
+    stance: np.ndarray,
+    t_truth: np.ndarray,
+    xy_truth: np.ndarray,
+    path_step_s: float = 0.1,
+) -> dict:
+    """How far the truth moved while the filter held the foot still.
+
+    For each stance of the estimate (a run of samples with the stance flag, from its first to
+    its last sample's time) the truth's 2-D displacement between those times, interpolated; a
+    zero-velocity update over a foot that still moves shortens the step by about that much.
+    Net displacement per stance rather than a path, so that a motion-capture track's jitter
+    (millimetres a sample) is not summed. The path to compare with is the truth's, sampled every
+    path_step_s seconds. Returns stances, stance_moved_m (the sum), stance_moved_median_m, path_m
+    and fraction (stance_moved_m / path_m)."""
+    t_est = np.asarray(t_est, dtype=float)
+    flag = np.asarray(stance, dtype=bool).astype(np.int8)
+    edges = np.diff(np.concatenate([[0], flag, [0]]))
+    first = np.flatnonzero(edges == 1)
+    last = np.flatnonzero(edges == -1) - 1
+    t_truth = np.asarray(t_truth, dtype=float)
+    xy = np.asarray(xy_truth, dtype=float)
+    inside = (t_truth >= t_est[0]) & (t_truth <= t_est[-1])
+    tt, xy = t_truth[inside], xy[inside]
+
+    def at(times: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.interp(times, tt, xy[:, i]) for i in range(2)])
+
+    moved = np.linalg.norm(at(t_est[last]) - at(t_est[first]), axis=1)
+    grid = np.append(np.arange(tt[0], tt[-1], path_step_s), tt[-1]) if len(tt) else tt
+    path = float(np.linalg.norm(np.diff(at(grid), axis=0), axis=1).sum()) if len(grid) > 1 else 0.0
+    total = float(moved.sum())
+    return {
+        "stances": int(len(first)),
+        "stance_moved_m": total,
+        "stance_moved_median_m": float(np.median(moved)) if len(moved) else 0.0,
+        "path_m": path,
+        "fraction": total / path if path else 0.0,
+    }
