@@ -13,6 +13,9 @@ import pytest
 from conftest import PROJECT_ROOT, magstep_command, shared_data_path
 
 from common.calibration import calibrate, given_field
+from common.ins.filter import NavParams
+from common.ins.tuning import score_walk
+from common.io.foot_walks import tracked_walks
 from common.sim.scenarios import calibration_rotation, walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, simulate
 
@@ -83,6 +86,13 @@ def test_report_on_real_walk_without_magnetometer(tmp_path):
     assert "note: no magnetometer in the file: INS/ZUPT only" in result.stdout
     assert end_errors(result.stdout)[INS] < 0.15
     assert list(drawn_in(png)["tracks"]) == [INS]
+    walk = next(w for w in tracked_walks(source.parent) if w.name == source.stem)
+    scored = score_walk(walk, NavParams())
+    drawn = drawn_in(png)["tracks"][INS]
+    assert drawn["armse_m"] == pytest.approx(scored["armse_m"], abs=1e-9), "not the bench's ARMSE"
+    assert drawn["end_error_m"] == pytest.approx(scored["end_error_m"], abs=1e-9)
+    assert 0.95 < drawn["scale"] < 1.1 and 0 < drawn["moved_in_stances"] < 0.05, drawn
+    assert f"ARMSE {scored['armse_m']:.3f} m  scale {drawn['scale']:.3f}" in result.stdout
     assert not list(source.parent.glob("*.nav.png")), "a report was written beside its input"
 
 

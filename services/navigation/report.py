@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.calibration import Calibration, CalibrationRefused, calibrate
-from common.ins.evaluation import rigid_align_2d, track_errors
+from common.ins.evaluation import motion_in_stance, rigid_align_2d, track_errors, track_scale
 from common.ins.filter import NavParams, NavTrack, navigate
 from common.io.recording import InputError, read_streams
 from common.io.streams import ImuRecording, SensorStreams, by_counter, imu_view
@@ -209,8 +209,14 @@ def write_report(
         entry = {"end_m": end.tolist(), "mag_used": int(track.counters["mag_used"])}
         if truth is not None:
             err = track_errors(track.t, track.position[:, :2], truth[:, 0], truth[:, 1:3], z_down)
-            line += f"  end error {err['end_error_m']:.3f} m  RMSE {err['rmse_m']:.3f} m"
-            entry["end_error_m"] = float(err["end_error_m"])
+            during = (truth[:, 0] >= track.t[0]) & (truth[:, 0] <= track.t[-1])
+            scale = track_scale(err["aligned"], xy[during])
+            moved = motion_in_stance(track.t, track.stance, truth[:, 0], xy)["fraction"]
+            line += (f"  end error {err['end_error_m']:.3f} m  RMSE {err['rmse_m']:.3f} m  "
+                     f"ARMSE {err['armse_m']:.3f} m  scale {scale:.3f}  "
+                     f"moved in stances {100 * moved:.1f} % of the path")  # fmt: skip
+            entry.update(end_error_m=float(err["end_error_m"]), armse_m=float(err["armse_m"]),
+                         scale=scale, moved_in_stances=moved)  # fmt: skip
         print(line)
         drawn["tracks"][label] = entry
         ax.plot(track.position[:, 0], track.position[:, 1], lw=1.2, label=label)
