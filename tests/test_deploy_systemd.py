@@ -113,8 +113,10 @@ def test_each_service_instance_runs_under_the_identity_of_its_own_config():
     identities = re.search(r'identities="([^"]+)"', script).group(1).replace("$device", "left-foot")
     instances = {n.removesuffix(".env.example") for n in ENV_EXAMPLES} - {"router"}
     assert instances <= set(identities.split())
-    configs = {expand("${MAGSTEP_ZENOH_CONFIG}", defaults, i)[0] for i in instances}
-    assert len(configs) == len(instances)
+    assert '>"$out/zenoh/$identity.json5"' in script, "make-site.sh names configs otherwise"
+    for instance in instances:
+        config = expand("${MAGSTEP_ZENOH_CONFIG}", defaults, instance)[0]
+        assert config == f"/etc/magstep/zenoh/{instance}.json5", (instance, config)
 
 
 def test_every_instance_named_in_the_template_has_an_environment_example():
