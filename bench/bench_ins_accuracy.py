@@ -169,29 +169,36 @@ def offline(walks, folds, causal, changes, reference) -> None:
     print(medians(smoothed[:, 0], smoothed[:, 1], reference))
 
 
-def where_it_falls_short(walks) -> None:
-    """Per walk, with the shipped defaults: the scale of the track against the truth (the
-    similarity fit's; above 1 when the track is shorter) and the truth's net motion inside the
-    filter's stances (common.ins.evaluation.motion_in_stance), the steps' share a zero-velocity
-    update cut short."""
-    print("\n== shipped defaults, all walks: the track's scale against the truth (above 1: shorter "
-          "than the truth) and how far the truth moved inside the filter's stances")  # fmt: skip
-    print("| walk | ARMSE (m) | PyShoe optimum (m) | scale | stances | moved in stances (m) "
-          "| of the path |\n|---|---|---|---|---|---|---|")  # fmt: skip
+def where_it_falls_short(walks, spot_m: float = 1.0) -> None:
+    """Per walk, with the shipped defaults: the scale s of the track against the truth (the
+    similarity fit's; the track is 1 − 1/s shorter than the truth) and the truth's net motion
+    inside the filter's stances (common.ins.evaluation.motion_in_stance), the steps' share a
+    zero-velocity update cut short. Walks whose truth spans less than ``spot_m`` in x and y are
+    marked and left out of the medians: their scale means nothing."""
+    print("\n== shipped defaults, all walks: the track's scale s against the truth (the track is "
+          "1 - 1/s shorter) and how far the truth moved inside the filter's stances")  # fmt: skip
+    print("| walk | ARMSE (m) | PyShoe optimum (m) | scale | track shorter by | stances "
+          "| moved in stances (m) | of the path |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
     scales, fractions = [], []
     for walk in walks:
         r = score_walk(walk, NavParams())
         inside = (walk.truth_t >= r["track"].t[0]) & (walk.truth_t <= r["track"].t[-1])
         scale = track_scale(r["aligned"], walk.truth_xy[inside])
         moved = motion_in_stance(r["track"].t, r["track"].stance, walk.truth_t, walk.truth_xy)
-        scales.append(scale)
-        fractions.append(moved["fraction"])
-        print(f"| {walk.name} | {r['armse_m']:.3f} | {walk.reference_armse_m:.3f} | {scale:.3f} "
+        spot = np.ptp(walk.truth_xy[inside], axis=0).max() < spot_m
+        if not spot:
+            scales.append(scale)
+            fractions.append(moved["fraction"])
+        print(f"| {walk.name}{' (a spot)' if spot else ''} | {r['armse_m']:.3f} "
+              f"| {walk.reference_armse_m:.3f} | {scale:.3f} | {100 * (1 - 1 / scale):.1f} % "
               f"| {moved['stances']} | {moved['stance_moved_m']:.3f} "
               f"| {100 * moved['fraction']:.1f} % |")  # fmt: skip
-    print(f"median scale {np.median(scales):.3f} (range {min(scales):.3f}-{max(scales):.3f}); "
-          f"median share of the path moved inside stances {100 * np.median(fractions):.1f} % "
-          f"(worst {100 * max(fractions):.1f} %)")  # fmt: skip
+    shorter = 100 * (1 - 1 / np.array(scales))
+    print(f"over the {len(scales)} walks spanning {spot_m:g} m or more: the track shorter by "
+          f"{np.median(shorter):.1f} % (median; {shorter.min():.1f} to {shorter.max():.1f} %, "
+          f"{np.count_nonzero(shorter > 0)} shorter); the truth moved inside the stances "
+          f"{100 * np.median(fractions):.1f} % of the path (median; worst "
+          f"{100 * max(fractions):.1f} %)")  # fmt: skip
 
 
 def main() -> int:

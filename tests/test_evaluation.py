@@ -47,3 +47,31 @@ def test_motion_in_stance_is_the_truth_net_displacement_over_each_stance():
     assert still["stances"] == 0 and still["stance_moved_m"] == 0.0 and still["fraction"] == 0.0
     standing = motion_in_stance(t_est, np.ones_like(stance), t_truth, np.zeros_like(truth))
     assert standing["stances"] == 1 and standing["path_m"] == 0.0 and standing["fraction"] == 0.0
+
+
+def test_the_scale_of_a_mirrored_track_is_that_of_the_best_rotation_not_a_reflection():
+    """A track mirrored against its truth cannot be rotated onto it: the scale is the least
+    squares one over rotations only (a brute-force search over the angle agrees)."""
+    t = np.linspace(0.0, 20.0, 401)
+    truth = np.column_stack([3.0 * np.sin(0.3 * t), 2.0 * np.cos(0.2 * t) + 0.1 * t])
+    mirrored = 0.9 * truth * [1.0, -1.0]
+    e = mirrored - mirrored.mean(axis=0)
+    c = truth - truth.mean(axis=0)
+    # for a rotation R the least-squares scale is Σ c·Re / Σ|e|², and the best R makes it largest
+    angles = np.linspace(-math.pi, math.pi, 20001)
+    best = max(np.sum(c * rotated(e, a)) / np.sum(e**2) for a in angles)
+    assert math.isclose(track_scale(mirrored, truth), best, rel_tol=1e-6)
+    assert track_scale(mirrored, truth) < track_scale(0.9 * truth, truth) - 0.05
+
+
+def test_motion_in_stance_counts_only_the_stances_the_truth_covers():
+    t_est = np.arange(0.0, 10.0 + 1e-9, 0.01)
+    stance = ((t_est >= 1.0) & (t_est <= 2.0)) | ((t_est >= 8.0) & (t_est <= 9.0))
+    t_truth = np.arange(0.0, 5.0 + 1e-9, 0.005)
+    truth = np.column_stack([t_truth, np.zeros_like(t_truth)])
+    short = motion_in_stance(t_est, stance, t_truth, truth)
+    assert short["stances"] == 1 and math.isclose(short["stance_moved_m"], 1.0, abs_tol=1e-9)
+    assert math.isclose(short["path_m"], 5.0, abs_tol=1e-9)
+    apart = motion_in_stance(t_est, stance, t_truth + 100.0, truth)
+    assert apart == {"stances": 0, "stance_moved_m": 0.0, "stance_moved_median_m": 0.0,
+                     "path_m": 0.0, "fraction": 0.0}  # fmt: skip

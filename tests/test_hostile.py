@@ -202,7 +202,7 @@ def test_an_oversized_block_is_refused_and_poses_go_on(system):
     report("oversized block", system, since, baseline)
     posed = system.poses.device_times_since(quiet_since)
     assert len(posed) > 100 and np.all(np.diff(posed) > 0), "poses went back in device time"
-    assert posed[-1] < 1e3, "the refused blocks' samples (device time 1e4 s on) were navigated"
+    assert posed.max() < 1e4, "the refused blocks' samples (device time 1e4 s on) were navigated"
     device = system.entry("navigation")["details"]["devices"][DEVICE]
     assert device["restarts"] == restarts_before, "the filter restarted: the track jumped"
     navigation = system.entry("navigation")

@@ -11,6 +11,7 @@ from conftest import shared_data_path
 from common.ins.evaluation import track_errors
 from common.ins.filter import NavParams, navigate
 from common.io.recording import read_imu_file
+from common.io.truth import truth_is_z_down
 
 pytestmark = pytest.mark.data
 
@@ -47,7 +48,7 @@ def test_vicon_trials_match_truth():
         track, meta = _run(name)
         truth = np.loadtxt(shared_data_path(f"foot/{name}.truth.csv"), delimiter=",", skiprows=1)
         errors = track_errors(
-            track.t, track.position[:, :2], truth[:, 0], truth[:, 1:3], "z down" in meta["axes"]
+            track.t, track.position[:, :2], truth[:, 0], truth[:, 1:3], truth_is_z_down(meta)
         )
         assert track.info["mounting"] == "z_down"
         ends.append(errors["end_error_m"])

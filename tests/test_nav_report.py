@@ -13,9 +13,11 @@ import pytest
 from conftest import PROJECT_ROOT, magstep_command, shared_data_path
 
 from common.calibration import calibrate, given_field
+from common.ins.evaluation import motion_in_stance, track_scale
 from common.ins.filter import NavParams
-from common.ins.tuning import score_walk
-from common.io.foot_walks import tracked_walks
+from common.ins.tuning import Walk, score_walk
+from common.io.recording import read_imu_file
+from common.io.truth import read_truth
 from common.sim.scenarios import calibration_rotation, walk_rectangle
 from common.sim.sensors import ImuModel, MagnetometerModel, simulate
 
@@ -86,13 +88,31 @@ def test_report_on_real_walk_without_magnetometer(tmp_path):
     assert "note: no magnetometer in the file: INS/ZUPT only" in result.stdout
     assert end_errors(result.stdout)[INS] < 0.15
     assert list(drawn_in(png)["tracks"]) == [INS]
-    walk = next(w for w in tracked_walks(source.parent) if w.name == source.stem)
+
+
+@pytest.mark.parametrize(
+    "name", ["pyshoe-vicon-2017-11-22-11-22-03", "pyshoe-vicon-2018-02-22-10-10-29"]
+)
+def test_report_scores_a_vicon_walk_as_the_accuracy_bench_does(tmp_path, name):
+    """ARMSE, end error, scale and motion inside stances in the report are the bench's figures
+    for the walk (common.ins.tuning.score_walk), for an IMU z down and one z up at rest (the
+    truth z-down in both)."""
+    source = shared_data_path(f"foot/{name}.csv")
+    result = report(str(source), "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    meta = json.loads(source.with_suffix(".json").read_text())
+    truth = read_truth(source.with_suffix(".truth.csv"), required=True)
+    walk = Walk.from_tables(name, read_imu_file(source), truth, meta)
     scored = score_walk(walk, NavParams())
-    drawn = drawn_in(png)["tracks"][INS]
+    inside = (walk.truth_t >= scored["track"].t[0]) & (walk.truth_t <= scored["track"].t[-1])
+    scale = track_scale(scored["aligned"], walk.truth_xy[inside])
+    moved = motion_in_stance(scored["track"].t, scored["track"].stance, walk.truth_t, walk.truth_xy)
+    drawn = drawn_in(tmp_path / f"{name}.nav.png")["tracks"][INS]
     assert drawn["armse_m"] == pytest.approx(scored["armse_m"], abs=1e-9), "not the bench's ARMSE"
     assert drawn["end_error_m"] == pytest.approx(scored["end_error_m"], abs=1e-9)
-    assert 0.95 < drawn["scale"] < 1.1 and 0 < drawn["moved_in_stances"] < 0.05, drawn
-    assert f"ARMSE {scored['armse_m']:.3f} m  scale {drawn['scale']:.3f}" in result.stdout
+    assert drawn["scale"] == pytest.approx(scale, abs=1e-9)
+    assert drawn["moved_in_stances"] == pytest.approx(moved["fraction"], abs=1e-9)
+    assert f"ARMSE {scored['armse_m']:.3f} m  scale {scale:.3f}" in result.stdout
     assert not list(source.parent.glob("*.nav.png")), "a report was written beside its input"
 
 

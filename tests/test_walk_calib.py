@@ -311,8 +311,9 @@ def test_calib_fit_walk_on_an_mt_byte_log_and_a_recording(tmp_path):
 
 
 def test_a_device_restart_or_bad_times_restart_the_filter_and_lose_nothing_after():
-    """Device time going back (a restarted device) and samples with no time restart the
-    in-use filter; what comes after is checked as a fresh filter checks it, check for check."""
+    """Samples with no time are passed over with their neighbours still checked (and passing),
+    and device time going back (a restarted device) restarts the in-use filter: what comes after
+    is checked as a fresh filter checks it, check for check."""
     case = walk_case(2, duration_s=60.0)
     d = case.data
     estimator = InUseCalibration(case_field(case), active=true_calibration(case))

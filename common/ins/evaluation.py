@@ -83,12 +83,14 @@ def motion_in_stance(
     """How far the truth moved while the filter held the foot still.
 
     For each stance of the estimate (a run of samples with the stance flag, from its first to
-    its last sample's time) the truth's 2-D displacement between those times, interpolated; a
-    zero-velocity update over a foot that still moves shortens the step by about that much.
-    Net displacement per stance rather than a path, so that a motion-capture track's jitter
-    (millimetres a sample) is not summed. The path to compare with is the truth's, sampled every
-    path_step_s seconds. Returns stances, stance_moved_m (the sum), stance_moved_median_m, path_m
-    and fraction (stance_moved_m / path_m)."""
+    its last sample's time) inside the truth's time span, the truth's 2-D displacement between
+    those times, interpolated; a zero-velocity update over a foot that still moves shortens the
+    step by about that much. Net displacement per stance rather than a path, so that a
+    motion-capture track's jitter (millimetres a sample) is not summed over the stances; the path
+    to compare with is the truth's sampled every path_step_s seconds (its jitter adds there, a
+    few centimetres over a walk). Stances outside the truth's span are not counted; with less than
+    two truth samples in the estimate's span everything is 0. Returns stances, stance_moved_m
+    (the sum), stance_moved_median_m, path_m and fraction (stance_moved_m / path_m)."""
     t_est = np.asarray(t_est, dtype=float)
     flag = np.asarray(stance, dtype=bool).astype(np.int8)
     edges = np.diff(np.concatenate([[0], flag, [0]]))
@@ -98,13 +100,18 @@ def motion_in_stance(
     xy = np.asarray(xy_truth, dtype=float)
     inside = (t_truth >= t_est[0]) & (t_truth <= t_est[-1])
     tt, xy = t_truth[inside], xy[inside]
+    if len(tt) < 2:
+        return {"stances": 0, "stance_moved_m": 0.0, "stance_moved_median_m": 0.0,
+                "path_m": 0.0, "fraction": 0.0}  # fmt: skip
+    covered = (t_est[first] >= tt[0]) & (t_est[last] <= tt[-1])
+    first, last = first[covered], last[covered]
 
     def at(times: np.ndarray) -> np.ndarray:
         return np.column_stack([np.interp(times, tt, xy[:, i]) for i in range(2)])
 
     moved = np.linalg.norm(at(t_est[last]) - at(t_est[first]), axis=1)
-    grid = np.append(np.arange(tt[0], tt[-1], path_step_s), tt[-1]) if len(tt) else tt
-    path = float(np.linalg.norm(np.diff(at(grid), axis=0), axis=1).sum()) if len(grid) > 1 else 0.0
+    grid = np.append(np.arange(tt[0], tt[-1], path_step_s), tt[-1])
+    path = float(np.linalg.norm(np.diff(at(grid), axis=0), axis=1).sum())
     total = float(moved.sum())
     return {
         "stances": int(len(first)),

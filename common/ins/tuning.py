@@ -23,6 +23,7 @@ import numpy as np
 
 from common.ins.evaluation import track_errors
 from common.ins.filter import NavParams, navigate
+from common.io.truth import truth_is_z_down
 
 STANCE_HOLD_CANDIDATES = (
     {"stance_hold": "quiet_onset"},
@@ -79,8 +80,7 @@ class Walk:
         The truth's y is negated when the json puts the truth in a z-down navigation frame (the
         PyShoe VICON walks, whatever the IMU's own mounting) so that it compares with an ENU track.
         """
-        z_down = "z-down" in meta.get("truth_system", "") or "z down" in meta.get("axes", "")
-        xy = truth[:, 1:3] * np.array([1.0, -1.0 if z_down else 1.0])
+        xy = truth[:, 1:3] * np.array([1.0, -1.0 if truth_is_z_down(meta) else 1.0])
         reference = meta.get("pyshoe_optimal_armse_m", {})
         return cls(
             name=name, t=recording.t, acc=recording.acc, gyr=recording.gyr, truth_t=truth[:, 0],

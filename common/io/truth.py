@@ -9,6 +9,14 @@ import numpy as np
 from common.io.streams import InputError
 
 
+def truth_is_z_down(meta: dict) -> bool:
+    """Whether a recording's description (its json) puts the truth's x, y in a z-down
+    navigation frame (seen from below; negate y for ENU): said by ``truth_system``, or implied by
+    an IMU at rest z down (``axes``). The PyShoe VICON walks' truth is z-down whatever the IMU's
+    own mounting (the 2018-02-22 walks have the IMU z up)."""
+    return "z-down" in str(meta.get("truth_system", "")) or "z down" in str(meta.get("axes", ""))
+
+
 def read_truth(path: str | pathlib.Path, required: bool = False) -> np.ndarray | None:
     """The truth track `t,x,y` (header line, then rows of numbers: s, m, m) as an (n, 3+) array;
     None when the file is absent and not ``required``.

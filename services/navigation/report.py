@@ -31,7 +31,7 @@ from common.ins.evaluation import motion_in_stance, rigid_align_2d, track_errors
 from common.ins.filter import NavParams, NavTrack, navigate
 from common.io.recording import InputError, read_streams
 from common.io.streams import ImuRecording, SensorStreams, by_counter, imu_view
-from common.io.truth import read_truth
+from common.io.truth import read_truth, truth_is_z_down
 
 DEFAULT_OUT = "magstep-report"
 INS_ALONE = "INS/ZUPT alone (no magnetometer)"
@@ -187,7 +187,7 @@ def write_report(
     except (InputError, ValueError, OSError) as exc:
         print(f"magstep report nav: {exc}", file=sys.stderr)
         return 2
-    z_down = "z down" in str(meta.get("axes", ""))
+    z_down = truth_is_z_down(meta)
     drawn: dict = {"file": str(source), "tracks": {}, "truth": None}
     fig, ax = plt.subplots(figsize=(8, 7))
     if truth is not None:
@@ -216,7 +216,8 @@ def write_report(
                      f"ARMSE {err['armse_m']:.3f} m  scale {scale:.3f}  "
                      f"moved in stances {100 * moved:.1f} % of the path")  # fmt: skip
             entry.update(end_error_m=float(err["end_error_m"]), armse_m=float(err["armse_m"]),
-                         scale=scale, moved_in_stances=moved)  # fmt: skip
+                         scale=scale if np.isfinite(scale) else None,
+                         moved_in_stances=moved)  # fmt: skip
         print(line)
         drawn["tracks"][label] = entry
         ax.plot(track.position[:, 0], track.position[:, 1], lw=1.2, label=label)
