@@ -88,6 +88,7 @@ def test_report_on_real_walk_without_magnetometer(tmp_path):
     assert "note: no magnetometer in the file: INS/ZUPT only" in result.stdout
     assert end_errors(result.stdout)[INS] < 0.15
     assert list(drawn_in(png)["tracks"]) == [INS]
+    assert not list(source.parent.glob("*.nav.png")), "a report was written beside its input"
 
 
 @pytest.mark.parametrize(
