@@ -31,7 +31,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from common.ins.evaluation import motion_in_stance, track_errors, track_scale  # noqa: E402
+from common.ins.evaluation import motion_in_stance, track_errors  # noqa: E402
 from common.ins.filter import NavParams, navigate  # noqa: E402
 from common.ins.smoother import navigate_smoothed  # noqa: E402
 from common.ins.tuning import (  # noqa: E402
@@ -169,9 +169,10 @@ def offline(walks, folds, causal, changes, reference) -> None:
     print(medians(smoothed[:, 0], smoothed[:, 1], reference))
 
 
-def where_it_falls_short(walks, spot_m: float = 1.0) -> None:
-    """Per walk, with the shipped defaults: the scale s of the track against the truth (the
-    similarity fit's; the track is 1 − 1/s shorter than the truth) and the truth's net motion
+def where_it_falls_short(walks, rows: list[dict], spot_m: float = 1.0) -> None:
+    """Per walk, with the shipped defaults (``rows``: score_walk's of each walk): the scale s
+    of the track against the truth (the similarity fit's; the track is 1 − 1/s shorter than the
+    truth) and the truth's net motion
     inside the filter's stances (common.ins.evaluation.motion_in_stance), the steps' share a
     zero-velocity update cut short. Walks whose truth spans less than ``spot_m`` in x and y are
     marked and left out of the medians: their scale means nothing."""
@@ -180,10 +181,9 @@ def where_it_falls_short(walks, spot_m: float = 1.0) -> None:
     print("| walk | ARMSE (m) | PyShoe optimum (m) | scale | track shorter by | stances "
           "| moved in stances (m) | of the path |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
     scales, fractions = [], []
-    for walk in walks:
-        r = score_walk(walk, NavParams())
+    for walk, r in zip(walks, rows, strict=True):
         inside = (walk.truth_t >= r["track"].t[0]) & (walk.truth_t <= r["track"].t[-1])
-        scale = track_scale(r["aligned"], walk.truth_xy[inside])
+        scale = r["scale"]
         moved = motion_in_stance(r["track"].t, r["track"].stance, walk.truth_t, walk.truth_xy)
         spot = np.ptp(walk.truth_xy[inside], axis=0).max() < spot_m
         if not spot:
@@ -253,8 +253,9 @@ def main() -> int:
             if guard is not None:
                 offline(walks, folds, figures, changes, reference)
 
+    scored: dict[str, list[dict]] = {}
     for label, params in ALTERNATIVES.items():
-        rows = [score_walk(w, params) for w in walks]
+        rows = scored[label] = [score_walk(w, params) for w in walks]
         armse = np.array([r["armse_m"] for r in rows])
         ends = np.array([r["end_error_m"] for r in rows])
         rmse = np.array([r["rmse_m"] for r in rows])
@@ -263,7 +264,7 @@ def main() -> int:
         print(medians(armse, ends, reference))
         print(f"2-D RMSE median {np.median(rmse):.4f} m, worst {rmse.max():.3f} m")
 
-    where_it_falls_short(walks)
+    where_it_falls_short(walks, scored["shipped defaults"])
 
     sets = {"shipped defaults": NavParams(), **EARLIER}
     print("\n== closed loops and simulation: end from start (m, % of distance walked)")

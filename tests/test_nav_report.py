@@ -107,6 +107,7 @@ def test_report_scores_a_vicon_walk_as_the_accuracy_bench_does(tmp_path, name):
     scored = score_walk(walk, NavParams())
     inside = (walk.truth_t >= scored["track"].t[0]) & (walk.truth_t <= scored["track"].t[-1])
     scale = track_scale(scored["aligned"], walk.truth_xy[inside])
+    assert scale == pytest.approx(scored["scale"], abs=1e-9)
     moved = motion_in_stance(scored["track"].t, scored["track"].stance, walk.truth_t, walk.truth_xy)
     drawn = drawn_in(tmp_path / f"{name}.nav.png")["tracks"][INS]
     assert drawn["armse_m"] == pytest.approx(scored["armse_m"], abs=1e-9), "not the bench's ARMSE"

@@ -34,9 +34,10 @@ def track_errors(
     truth_z_down: the truth's horizontal axes belong to a z-down navigation frame (x, y seen from
     below); its y is negated to bring it into the z-up frame of the estimate. Returns
     end_error_m (distance between the last points), rmse_m (root mean square of the 2-D distance),
-    mean_error_m and armse_m over the track. armse_m is the figure PyShoe reports (Wagstaff et al.
-    2020, its compute_error '2d'): the mean over samples of √((e_x² + e_y²)/2), i.e. the mean 2-D
-    distance over √2, so that it compares with `pyshoe_optimal_armse_m` of the VICON walks.
+    mean_error_m and armse_m over the track, and scale (track_scale's). armse_m is the figure
+    PyShoe reports (Wagstaff et al. 2020, its compute_error '2d'): the mean over samples of
+    √((e_x² + e_y²)/2), i.e. the mean 2-D distance over √2, so that it compares with
+    `pyshoe_optimal_armse_m` of the VICON walks.
     """
     t_truth = np.asarray(t_truth, dtype=float)
     inside = (t_truth >= t_est[0]) & (t_truth <= t_est[-1])
@@ -49,6 +50,7 @@ def track_errors(
     aligned = est @ R.T + b
     err = np.linalg.norm(aligned - truth, axis=1)
     return {
+        "scale": _scale_of_rotated(aligned, truth),
         "end_error_m": float(err[-1]),
         "rmse_m": float(np.sqrt(np.mean(err**2))),
         "mean_error_m": float(np.mean(err)),
@@ -62,15 +64,19 @@ def track_errors(
 def track_scale(estimate: np.ndarray, truth: np.ndarray) -> float:
     """The scale s of the best similarity s·R·estimate + b ≈ truth (least squares, Umeyama
     1991, eq. 42), both (n, 2) at the same times: above 1 when the estimated track is shorter
-    than the truth (steps underestimated), below 1 when it is longer."""
-    e = estimate - estimate.mean(axis=0)
-    t = truth - truth.mean(axis=0)
+    than the truth (steps underestimated), below 1 when it is longer; NaN for an estimate that
+    does not move. R is rigid_align_2d's (the best rotation does not depend on the scale)."""
+    R, _, _ = rigid_align_2d(estimate, truth)
+    return _scale_of_rotated(estimate @ R.T, truth)
+
+
+def _scale_of_rotated(rotated: np.ndarray, truth: np.ndarray) -> float:
+    """track_scale of an estimate already rotated onto the truth (shifts do not matter)."""
+    e = rotated - rotated.mean(axis=0)
     spread = float(np.sum(e**2))
     if spread == 0.0:
         return float("nan")
-    u, singular, vt = np.linalg.svd(t.T @ e)
-    d = np.sign(np.linalg.det(u @ vt))
-    return float((singular[0] + d * singular[1]) / spread)
+    return float(np.sum(e * (truth - truth.mean(axis=0))) / spread)
 
 
 def motion_in_stance(

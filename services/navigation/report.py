@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.calibration import Calibration, CalibrationRefused, calibrate
-from common.ins.evaluation import motion_in_stance, rigid_align_2d, track_errors, track_scale
+from common.ins.evaluation import motion_in_stance, rigid_align_2d, track_errors
 from common.ins.filter import NavParams, NavTrack, navigate
 from common.io.recording import InputError, read_streams
 from common.io.streams import ImuRecording, SensorStreams, by_counter, imu_view
@@ -209,8 +209,7 @@ def write_report(
         entry = {"end_m": end.tolist(), "mag_used": int(track.counters["mag_used"])}
         if truth is not None:
             err = track_errors(track.t, track.position[:, :2], truth[:, 0], truth[:, 1:3], z_down)
-            during = (truth[:, 0] >= track.t[0]) & (truth[:, 0] <= track.t[-1])
-            scale = track_scale(err["aligned"], xy[during])
+            scale = err["scale"]
             moved = motion_in_stance(track.t, track.stance, truth[:, 0], xy)["fraction"]
             line += (f"  end error {err['end_error_m']:.3f} m  RMSE {err['rmse_m']:.3f} m  "
                      f"ARMSE {err['armse_m']:.3f} m  scale {scale:.3f}  "
