@@ -124,6 +124,12 @@ def status_answers(session, key_expr: str, timeout_s: float = 1.0) -> list:
     ]
 
 
+def status_answer(session, key_expr: str, timeout_s: float = 1.0):
+    """The first status (messages.Status) answering ``key_expr``; None when none answered."""
+    answers = status_answers(session, key_expr, timeout_s)
+    return answers[0] if answers else None
+
+
 def services_up(endpoint: str) -> set[str]:
     """Names of the services `magstep status` lists."""
     return {entry["service"] for entry in status_entries(endpoint)}

@@ -14,7 +14,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, status_answers, stop_process, wait_until
+from conftest import free_port, start_magstep, status_answer, stop_process, wait_until
 
 from common import bus, keys, messages
 from common.limits import CATCH_UP_S
@@ -53,8 +53,7 @@ class Collector:
 
 
 def query_status(session: zenoh.Session, instance: str) -> messages.Status | None:
-    answers = status_answers(session, keys.status("magstep", "acquisition", instance), 5.0)
-    return answers[0] if answers else None
+    return status_answer(session, keys.status("magstep", "acquisition", instance), 5.0)
 
 
 def test_emulated_device_to_subscriber_with_unplug(tmp_path, router_endpoint):

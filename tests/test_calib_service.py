@@ -22,7 +22,7 @@ from conftest import (
     run_calib,
     served_history,
     start_magstep,
-    status_answers,
+    status_answer,
     stop_process,
     wait_until,
 )
@@ -263,8 +263,8 @@ def test_bad_session_requests(tmp_path, router_endpoint):
         raw.put(b"\xc1")
 
         def rejected():
-            answers = status_answers(session, keys.status("magstep", "calibration", "bad"), 5.0)
-            return bool(answers) and answers[0].counters.get("rejected", 0) >= 3
+            status = status_answer(session, keys.status("magstep", "calibration", "bad"), 5.0)
+            return status is not None and status.counters.get("rejected", 0) >= 3
 
         assert wait_until(rejected, 30, 0.5)
         assert run_calib(router_endpoint, "status", "--dev", DEV).returncode == 0  # still serving

@@ -13,7 +13,14 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, status_answers, stop_process, wait_until
+from conftest import (
+    free_port,
+    start_magstep,
+    status_answer,
+    status_answers,
+    stop_process,
+    wait_until,
+)
 from mcap.reader import make_reader
 
 from common import bus, keys, messages
@@ -265,8 +272,8 @@ def test_a_recordings_foxglove_channels_decode_by_their_declared_encodings(
             sent = 20 * 4 + 2
 
             def written() -> bool:
-                answers = status_answers(session, keys.status(NS, "recorder", "foxrec"), 1.0)
-                return bool(answers) and answers[0].counters.get("written", 0) >= sent
+                status = status_answer(session, keys.status(NS, "recorder", "foxrec"), 1.0)
+                return status is not None and status.counters.get("written", 0) >= sent
 
             assert wait_until(written, 30), (tmp_path / "rec.log").read_text()
     finally:

@@ -14,7 +14,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, start_magstep, status_answers, wait_until
+from conftest import free_port, start_magstep, status_answer, status_answers, wait_until
 from test_ins import walk_like
 
 from common import bus, messages
@@ -168,8 +168,8 @@ def test_status_carries_readiness_from_the_first_answer(tmp_path):
 
 
 def navigation_counters(session: zenoh.Session) -> dict[str, int] | None:
-    answers = status_answers(session, "magstep/status/navigation/*", 5.0)
-    return answers[0].counters if answers else None
+    status = status_answer(session, "magstep/status/navigation/*", 5.0)
+    return status.counters if status is not None else None
 
 
 def test_devices_are_followed_by_their_presence_and_navigated_from_their_first_sample(tmp_path):
@@ -253,8 +253,7 @@ def test_service_uses_corrected_magnetometer_when_present(tmp_path):
             ).read_text()
 
             def status():
-                answers = status_answers(session, "magstep/status/navigation/*", 10.0)
-                return answers[0] if answers else None
+                return status_answer(session, "magstep/status/navigation/*", 10.0)
 
             answer = wait_until(status, 30)
             assert answer is not None

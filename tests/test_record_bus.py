@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port, magstep_command, start_magstep, status_answers, wait_until
+from conftest import free_port, magstep_command, start_magstep, status_answer, wait_until
 from mcap.reader import make_reader
 
 from common import bus, keys, messages
@@ -106,8 +106,7 @@ def bus_config(endpoint: str) -> zenoh.Config:
 
 
 def recorder_status(session: zenoh.Session, instance: str) -> messages.Status | None:
-    answers = status_answers(session, keys.status(NS, "recorder", instance), 2.0)
-    return answers[0] if answers else None
+    return status_answer(session, keys.status(NS, "recorder", instance), 2.0)
 
 
 def start_recorder(tmp_path, endpoint: str, name: str, *extra: str) -> subprocess.Popen:

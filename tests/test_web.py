@@ -13,7 +13,7 @@ from conftest import (
     free_port,
     run_magstep,
     start_magstep,
-    status_answers,
+    status_answer,
     stop_process,
     wait_until,
 )
@@ -319,8 +319,7 @@ def service_status(endpoint: str, service: str) -> messages.Status | None:
 
     conf = bus.make_config(mode="client", listen=[], connect=[endpoint])
     with zenoh.open(conf) as session:
-        answers = status_answers(session, f"{NS}/status/{service}/*", 2.0)
-    return answers[0] if answers else None
+        return status_answer(session, f"{NS}/status/{service}/*", 2.0)
 
 
 @pytest.mark.e2e
